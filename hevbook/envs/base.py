@@ -1,0 +1,454 @@
+"""What the three environments share: options, controllers, the step skeleton and observations.
+
+Each environment subclasses :class:`ArenaEnv` and supplies its layout (``_build``), its events
+(``_resolve_events``) and its footprints (``_dynamic_footprints``). The base class owns the
+PettingZoo Parallel API, input checking, the two controllers and the grid observations, so the
+rules read the same in every env:
+
+* ``world`` agents act with ``MultiDiscrete([3, 3])``: branch 0 is none / north / south, branch 1
+  is none / east / west; the agent snaps to that compass heading and pushes forward
+  (REFERENCE.md section 2).
+* ``ego`` and ``ego_forward`` agents act with ``Discrete(7)``: no-op, forward, back, turn left,
+  turn right, strafe left, strafe right; turns are 200 deg/s, strafes push at 0.75 of forward.
+* One ``step()`` is one decision: the action is held for 5 physics steps of 0.02 s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from ..sensors.grid import FRAMES, Channel, Footprints, GridSensor
+from ..sim.world import PHYSICS_DT, SUBSTEPS, PhysicsWorld
+
+#: turn rate of ego agents (REFERENCE.md section 2: 200 deg/s, 4 deg per physics step).
+TURN_RATE = math.radians(200.0)
+#: strafe push relative to forward (REFERENCE.md section 2).
+STRAFE_FACTOR = 0.75
+
+EGO_ACTIONS = ("noop", "forward", "back", "turn_left", "turn_right", "strafe_left", "strafe_right")
+#: world-frame branches: index -> unit step along (north, east).
+_NS = (0.0, 1.0, -1.0)
+_EW = (0.0, 1.0, -1.0)
+
+
+@dataclass(frozen=True)
+class Option:
+    """One option of an env: default, check and a line of documentation.
+
+    Args:
+        default: the paper's value.
+        check: returns ``None`` for a good value, else a phrase saying what is allowed.
+        doc: what the option does.
+    """
+
+    default: Any
+    check: Callable[[Any], str | None]
+    doc: str
+
+
+def int_in(lo: int, hi: int) -> Callable[[Any], str | None]:
+    """A check for an integer in ``[lo, hi]``."""
+    def check(x):
+        if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or not lo <= x <= hi:
+            return f"an integer in [{lo}, {hi}]"
+        return None
+    return check
+
+
+def float_in(lo: float, hi: float) -> Callable[[Any], str | None]:
+    """A check for a real number in ``[lo, hi]``."""
+    def check(x):
+        if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) \
+                or not lo <= float(x) <= hi:
+            return f"a number in [{lo}, {hi}]"
+        return None
+    return check
+
+
+def is_bool(x) -> str | None:
+    """A check for ``True`` or ``False``."""
+    return None if isinstance(x, (bool, np.bool_)) else "True or False"
+
+
+class EpisodeOver(RuntimeError):
+    """Raised by ``step()`` when no agent is alive (the episode ended; call ``reset()``)."""
+
+
+class ArenaEnv(ParallelEnv):
+    """Base class of the hevbook environments (PettingZoo Parallel API).
+
+    Subclasses set ``NAME``, ``OPTIONS``, ``PRESETS``, ``KINDS``, ``RL_CHANNELS``,
+    ``GT_CHANNELS``, the grid geometry and the agent's physics constants, and implement
+    ``_build``, ``_dynamic_footprints`` and ``_resolve_events``.
+
+    Args:
+        frame: ``"world"``, ``"ego"`` or ``"ego_forward"``: the frame of the grid observation
+            and of the controller.
+        render_mode: ``None`` or ``"rgb_array"`` (a top-down image).
+        preset: a named preset of options (see ``PRESETS``), applied before ``options``.
+        **options: the env's options (see ``OPTIONS``).
+
+    Raises:
+        ValueError: unknown frame, render mode, preset or option, or an option out of range.
+    """
+
+    NAME = "arena"
+    OPTIONS: dict[str, Option] = {}
+    PRESETS: dict[str, dict] = {}
+    KINDS: tuple[str, ...] = ()
+    RL_CHANNELS: tuple[Channel, ...] = ()
+    GT_CHANNELS: tuple[Channel, ...] = ()
+    RL_GRID = (32, 32)
+    GT_GRID = (64, 64)
+    AGENT_SHAPE = "box"
+    AGENT_SIZE = 1.0  # side of a box agent or radius of a disc agent
+    AGENT_MASS = 10.0
+    AGENT_SPEED = 5.0
+    AGENT_PUSH = 250.0
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / (SUBSTEPS * PHYSICS_DT))),
+                "is_parallelizable": True}
+
+    def __init__(self, frame: str = "world", render_mode: str | None = None,
+                 preset: str | None = None, **options):
+        if frame not in FRAMES:
+            raise ValueError(f"unknown frame {frame!r}; allowed: {list(FRAMES)}")
+        allowed_modes = self.metadata["render_modes"]
+        if render_mode is not None and render_mode not in allowed_modes:
+            raise ValueError(f"unknown render_mode {render_mode!r}; allowed: None or "
+                             f"{allowed_modes}")
+        self.frame = frame
+        self.render_mode = render_mode
+        self.preset = preset
+        self.options = self.resolve_options(preset, options)
+        self.metadata = dict(self.metadata, name=f"{self.NAME}_{frame}")
+        self._configure()
+        self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
+        self.agent_name_mapping = {a: i for i, a in enumerate(self.possible_agents)}
+        self.sensor = self._make_sensor(frame, self.RL_GRID, self.rl_cell_size, self.RL_CHANNELS)
+        self.state_sensor = self._make_sensor(
+            "world", self.RL_GRID, self.rl_cell_size,
+            tuple(Channel("agent") if c.name == "self" else c for c in self.RL_CHANNELS
+                  if c.name != "allies"))
+        obs_space = spaces.Box(0.0, 1.0, self.sensor.obs_shape, dtype=np.float32)
+        act_space = (spaces.MultiDiscrete([3, 3]) if frame == "world"
+                     else spaces.Discrete(len(EGO_ACTIONS)))
+        self._observation_spaces = {a: obs_space for a in self.possible_agents}
+        self._action_spaces = {a: act_space for a in self.possible_agents}
+        self.state_space = spaces.Box(0.0, 1.0, self.state_sensor.obs_shape, dtype=np.float32)
+        self.agents: list[str] = []
+        self._rng = np.random.default_rng()
+        self._world: PhysicsWorld | None = None
+        self._poses_world = None
+        self._ended = True
+
+    # -- options ----------------------------------------------------------------------------
+    @classmethod
+    def resolve_options(cls, preset: str | None, options: dict) -> dict:
+        """The defaults, updated by the preset, then by ``options``, all checked."""
+        if preset is not None and preset not in cls.PRESETS:
+            raise ValueError(f"unknown preset {preset!r} for {cls.NAME}; allowed: "
+                             f"{sorted(cls.PRESETS)}")
+        merged = {name: opt.default for name, opt in cls.OPTIONS.items()}
+        if preset is not None:
+            merged.update(cls.PRESETS[preset])
+        for name, value in options.items():
+            if name not in cls.OPTIONS:
+                raise ValueError(f"unknown option {name!r} for {cls.NAME}; allowed: "
+                                 f"{sorted(cls.OPTIONS)}")
+            merged[name] = value
+        for name, value in merged.items():
+            problem = cls.OPTIONS[name].check(value)
+            if problem is not None:
+                raise ValueError(f"option {name}={value!r} for {cls.NAME} is out of range; "
+                                 f"allowed: {problem}")
+        cls._check_option_relations(merged)
+        return merged
+
+    @classmethod
+    def _check_option_relations(cls, options: dict) -> None:
+        """Checks that involve several options (subclasses raise ``ValueError``)."""
+
+    def _configure(self) -> None:
+        """Derive sizes from the options (subclasses set ``n_agents``, cell sizes, ...)."""
+        raise NotImplementedError
+
+    def _make_sensor(self, frame, shape, cell_size, channels) -> GridSensor:
+        return GridSensor(frame, shape, cell_size, channels, self.KINDS)
+
+    def ground_truth_sensor(self, frame: str) -> GridSensor:
+        """The perception ground-truth grid (REFERENCE.md section 6) in ``frame``."""
+        return self._make_sensor(frame, self.GT_GRID, self.gt_cell_size, self.GT_CHANNELS)
+
+    # -- spaces -----------------------------------------------------------------------------
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._action_spaces[agent]
+
+    # -- reset / step -----------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Start an episode.
+
+        Args:
+            seed: seeds the episode's random layout; the same seed gives the same episode.
+            options: accepted for the PettingZoo API and not read: an env's options are fixed
+                when it is made (``make_env(name, **options)``).
+
+        Returns:
+            ``(observations, infos)`` for every agent.
+        """
+        if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
+            self._rng = np.random.default_rng(int(seed))
+        self._world = PhysicsWorld()
+        self.agents = list(self.possible_agents)
+        self.num_steps = 0
+        self._ended = False
+        self._alive = np.ones(self.n_agents, dtype=bool)
+        self._bodies: list = [None] * self.n_agents
+        self._controls: list = [None] * self.n_agents
+        self._build(self._rng)
+        self._static = self._static_footprints()
+        obs = self._observe()
+        infos = {a: {"group_reward": 0.0, "events": []} for a in self.agents}
+        return obs, infos
+
+    def step(self, actions: dict):
+        """Advance one decision (5 physics steps).
+
+        Args:
+            actions: one action for every live agent.
+
+        Returns:
+            ``(observations, rewards, terminations, truncations, infos)``.
+
+        Raises:
+            EpisodeOver: when the episode has ended.
+            ValueError: for actions of unknown or removed agents, missing agents, or actions
+                outside the action space.
+        """
+        if self._ended or self._world is None:
+            raise EpisodeOver(f"step() called on an ended episode of {self.NAME}; "
+                              f"call reset() first")
+        self._check_actions(actions)
+        # 1. apply the controllers
+        for agent in self.agents:
+            self._apply_action(self.agent_name_mapping[agent], actions[agent])
+        # 2. advance the physics, collecting contact events
+        self._pre_physics()
+        self._world.step()
+        self.num_steps += 1
+        # 3. turn contacts and rules into events, rewards, removals and the end of the episode
+        live_before = list(self.agents)
+        group_reward, events, removed, terminated = self._resolve_events()
+        group_reward += self.time_penalty_per_step
+        truncated = (not terminated) and self.num_steps >= self.max_steps
+        # 4. observe the agents still alive, then end what must end
+        for i in removed:
+            self._alive[i] = False
+        self.agents = [a for a in live_before if self._alive[self.agent_name_mapping[a]]]
+        obs_agents = live_before  # removed agents get a final observation too
+        obs = self._observe(obs_agents)
+        rewards = {a: float(group_reward) for a in live_before}
+        terminations = {a: bool(terminated or not self._alive[self.agent_name_mapping[a]])
+                        for a in live_before}
+        truncations = {a: bool(truncated) for a in live_before}
+        infos = {a: {"group_reward": float(group_reward), "events": list(events)}
+                 for a in live_before}
+        if terminated or truncated or not self.agents:
+            self.agents = []
+            self._ended = True
+        return obs, rewards, terminations, truncations, infos
+
+    def _check_actions(self, actions) -> None:
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict of agent name -> action, got "
+                             f"{type(actions).__name__}")
+        live = set(self.agents)
+        extra = [a for a in actions if a not in live]
+        if extra:
+            dead = [a for a in extra if a in self.agent_name_mapping]
+            what = "removed or finished" if dead else "unknown"
+            raise ValueError(f"actions for {what} agents {sorted(map(str, extra))}; live agents: "
+                             f"{self.agents}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"missing actions for live agents {missing}")
+        space = self._action_spaces[self.possible_agents[0]]
+        for agent, action in actions.items():
+            if not self._valid_action(action):
+                allowed = ("two integers [ns, ew] each in {0, 1, 2} (MultiDiscrete([3, 3]))"
+                           if self.frame == "world" else "an integer in 0..6 (Discrete(7))")
+                raise ValueError(f"action {action!r} for {agent} is outside the action space "
+                                 f"{space}; allowed: {allowed}")
+
+    def _valid_action(self, action) -> bool:
+        if self.frame == "world":
+            a = np.asarray(action)
+            return (a.shape == (2,) and np.issubdtype(a.dtype, np.integer)
+                    and bool(((a >= 0) & (a <= 2)).all()))
+        if isinstance(action, (bool, np.bool_)):
+            return False
+        if isinstance(action, np.ndarray):
+            if action.shape != () or not np.issubdtype(action.dtype, np.integer):
+                return False
+            action = int(action)
+        return isinstance(action, (int, np.integer)) and 0 <= action < len(EGO_ACTIONS)
+
+    def _apply_action(self, i: int, action) -> None:
+        """Set the agent's commanded velocity and heading change for the next decision."""
+        body, control = self._bodies[i], self._controls[i]
+        speed = self.AGENT_SPEED
+        if self.frame == "world":
+            ns, ew = int(action[0]), int(action[1])
+            dx, dy = _EW[ew], _NS[ns]
+            body.angular_velocity = 0.0
+            if dx == 0.0 and dy == 0.0:
+                control.velocity = (0.0, 0.0)
+                return
+            heading = math.atan2(dy, dx)
+            body.angle = heading
+            control.velocity = (speed * math.cos(heading), speed * math.sin(heading))
+            return
+        a = int(action)
+        body.angular_velocity = 0.0
+        h = body.angle
+        fx, fy = math.cos(h), math.sin(h)
+        if a == 0:
+            v = (0.0, 0.0)
+        elif a == 1:
+            v = (speed * fx, speed * fy)
+        elif a == 2:
+            v = (-speed * fx, -speed * fy)
+        elif a in (3, 4):
+            body.angular_velocity = TURN_RATE if a == 3 else -TURN_RATE
+            v = (0.0, 0.0)
+        else:  # strafe: left is (-fy, fx)
+            s = STRAFE_FACTOR * speed * (1.0 if a == 5 else -1.0)
+            v = (-s * fy, s * fx)
+        control.velocity = v
+
+    def _pre_physics(self) -> None:
+        """Hook before the physics of a decision (the dragon's walk)."""
+
+    # -- observations -----------------------------------------------------------------------
+    def agent_poses(self) -> np.ndarray:
+        """``(n_agents, 3)`` pose ``(x, y, heading)`` of every agent (last pose if removed)."""
+        if self.num_steps == getattr(self, "_poses_step", None) and \
+                self._poses_world is self._world:
+            return self._last_poses
+        poses = self._last_poses.copy() if self._poses_world is self._world else \
+            np.zeros((self.n_agents, 3))
+        for i in np.flatnonzero(self._alive):
+            body = self._bodies[i]
+            x, y = body.position
+            poses[i] = (x, y, body.angle)
+        self._last_poses, self._poses_step, self._poses_world = poses, self.num_steps, self._world
+        return poses
+
+    def footprints(self) -> Footprints:
+        """Everything on the floor now: the static layout and the moving objects."""
+        return Footprints.concat([self._static, self._dynamic_footprints(self.agent_poses())])
+
+    def _agent_parts(self, agent_poses: np.ndarray) -> dict:
+        """Footprint arrays of the live agents (boxes or discs tagged with their index), as
+        keyword arguments of :class:`Footprints` for the agents' shape."""
+        live = np.flatnonzero(self._alive)
+        kind = np.full(live.size, self.KINDS.index("agent"), dtype=np.int64)
+        if self.AGENT_SHAPE == "box":
+            return dict(box_center=agent_poses[live, :2],
+                        box_half=np.full((live.size, 2), self.AGENT_SIZE / 2),
+                        box_angle=agent_poses[live, 2], box_kind=kind, box_agent=live)
+        return dict(disc_center=agent_poses[live, :2],
+                    disc_radius=np.full(live.size, self.AGENT_SIZE), disc_kind=kind,
+                    disc_agent=live)
+
+    def _observe(self, agents=None) -> dict:
+        agents = self.agents if agents is None else agents
+        if not agents:
+            return {}
+        idx = [self.agent_name_mapping[a] for a in agents]
+        poses = self.agent_poses()
+        grids = self.sensor.observe(self._dynamic_footprints(poses), poses, observers=idx,
+                                    static=self._static)
+        return {a: grids[k] for k, a in enumerate(agents)}
+
+    def observe(self, agent: str) -> np.ndarray:
+        """The current grid observation of one agent."""
+        if agent not in self.agent_name_mapping:
+            raise ValueError(f"unknown agent {agent!r}; allowed: {self.possible_agents}")
+        return self._observe([agent])[agent]
+
+    def state(self) -> np.ndarray:
+        """The global state for a centralised critic: the world-frame grid of the RL channels
+        with all agents in one ``agent`` channel, shape ``state_space.shape``."""
+        if self._world is None:
+            raise EpisodeOver(f"state() called before reset() on {self.NAME}")
+        poses = self.agent_poses()
+        return self.state_sensor.observe(self._dynamic_footprints(poses), poses,
+                                         observers=[0], static=self._static)[0]
+
+    def ground_truth(self, frame: str = "world", reference_agent: int = 0) -> np.ndarray:
+        """The perception target (classes x 64 x 64, or 64 x 128) in ``frame``; ego frames are
+        centred on ``reference_agent`` (its last pose if it was removed)."""
+        if not 0 <= reference_agent < self.n_agents:
+            raise ValueError(f"reference_agent must be in [0, {self.n_agents - 1}], got "
+                             f"{reference_agent!r}")
+        sensor = self.ground_truth_sensor(frame)
+        return sensor.observe(self.footprints(), self.agent_poses(),
+                              observers=[reference_agent])[0]
+
+    # -- rendering --------------------------------------------------------------------------
+    def render(self):
+        """A top-down RGB image of the arena (``render_mode="rgb_array"``), else ``None``."""
+        if self.render_mode is None:
+            return None
+        from ..render.topdown import render_topdown
+        return render_topdown(self)
+
+    def close(self) -> None:
+        self._world = None
+
+    # -- helpers for heuristics -------------------------------------------------------------
+    def action_toward(self, agent: str, direction) -> Any:
+        """The action that moves ``agent`` along world ``direction`` (a 2-vector; zero = stop)
+        under this env's controller: the nearest compass heading for world agents, turn then
+        go forward for ego agents."""
+        dx, dy = float(direction[0]), float(direction[1])
+        if self.frame == "world":
+            if dx * dx + dy * dy < 1e-12:
+                return np.array([0, 0], dtype=np.int64)
+            octant = int(round(math.atan2(dy, dx) / (math.pi / 4))) % 8
+            ns = (0, 1, 1, 1, 0, 2, 2, 2)[octant]
+            ew = (1, 1, 0, 2, 2, 2, 0, 1)[octant]
+            return np.array([ns, ew], dtype=np.int64)
+        if dx * dx + dy * dy < 1e-12:
+            return 0
+        body = self._bodies[self.agent_name_mapping[agent]]
+        err = (math.atan2(dy, dx) - body.angle + math.pi) % (2 * math.pi) - math.pi
+        if abs(err) > math.radians(25):
+            return 3 if err > 0 else 4
+        return 1
+
+    # -- to implement -----------------------------------------------------------------------
+    def _build(self, rng: np.random.Generator) -> None:
+        raise NotImplementedError
+
+    def _static_footprints(self) -> Footprints:
+        raise NotImplementedError
+
+    def _dynamic_footprints(self, agent_poses: np.ndarray) -> Footprints:
+        """The moving footprints (agents and objects), given the agents' current poses."""
+        raise NotImplementedError
+
+    def _resolve_events(self) -> tuple[float, list, list, bool]:
+        """Returns ``(group_reward, events, removed_agent_indices, terminated)``."""
+        raise NotImplementedError

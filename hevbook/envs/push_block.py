@@ -1,0 +1,233 @@
+"""Cooperative Push Block: three agents push blocks of three sizes into a goal strip.
+
+===================  ==========================================================================
+Import               ``hevbook.make_env("push_block", frame=...)``
+Agents               3 (``agent_0`` .. ``agent_2``), 1 x 1 boxes
+Action space         ``world``: ``MultiDiscrete([3, 3])``; ``ego``, ``ego_forward``: ``Discrete(7)``
+Observation          ``Box(0, 1, (5, 32, 32), float32)``: self, allies, block (size / 3), goal,
+                     wall; cells of 0.8 (the arena plus a margin)
+State                ``Box(0, 1, (4, 32, 32), float32)``: agent, block, goal, wall (world frame)
+Ground truth         agent, goal, block at 64 x 64 cells of 0.4 (REFERENCE.md section 6)
+===================  ==========================================================================
+
+**Task** (REFERENCE.md section 3; Cohen et al. 2022). A 25 x 25 arena with a goal strip 4.3
+deep along one whole wall. Six blocks, two each of size 1, 2 and 3 (masses 10, 100, 150), spawn
+with the three agents in the central 12.5 x 12.5 square, each clear of the others, at random
+headings. With ``rotate_arena`` (the default) the goal wall is drawn at random each reset; without
+it, the goal is always south, as in the paper's world-centric scenes.
+
+**A block of size k needs k agents.** Floor friction on a block of size k is
+``(k - 1/2) x`` the push of one agent (see :mod:`hevbook.sim.world`): k - 1 agents pushing
+together do not move it at all, k agents accelerate it at about 1 u/s^2 up to the agents' speed.
+
+**Rewards.** The moment a block touches the goal strip it is removed and the team gets its size
+as group reward (+1, +2, +3; 12 in all). Every decision costs ``0.5 / max_steps``, so a full
+episode of doing nothing scores -0.5. Every agent's reward is the group reward.
+
+**Termination and truncation.** The episode terminates when every block is in; it is truncated
+after ``max_steps`` decisions (1,000 = 5,000 physics steps, the stock limit).
+
+**Options** (``make_env`` keywords; defaults are the paper's): see :data:`OPTIONS`.
+Presets: ``small``: see :data:`PRESETS`.
+
+Version history: v0 (hevbook 0.1.0).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..sensors.grid import Channel, Footprints
+from ..sim.world import CT_BLOCK, CT_GOAL, SUBSTEPS, rotation
+from .base import ArenaEnv, Option, float_in, int_in, is_bool
+
+ARENA_SIZE = 25.0  # side of the square arena (REFERENCE.md section 3)
+GOAL_DEPTH = 4.3  # depth of the goal strip along one wall
+WALL_THICKNESS = 1.0  # design: thick enough that nothing tunnels through at these speeds
+BLOCK_SIZES = (1, 2, 3)
+BLOCK_MASS = {1: 10.0, 2: 100.0, 3: 150.0}  # REFERENCE.md section 3
+AGENT_PUSH = 400.0  # N; design: reaches 5 u/s within one decision when free
+#: floor friction of a size-k block in units of one agent's push: k - 1 agents cannot move it.
+BLOCK_FRICTION_IN_PUSHES = {k: k - 0.5 for k in BLOCK_SIZES}
+BLOCK_HEIGHT = 0.75  # for the cameras
+SPAWN_CLEARANCE = 1.5  # half side of the clearance box (3 x 3) around a spawn point
+RL_CELLS = 32
+GT_CELLS = 64
+GRID_MARGIN = 1.024  # grids cover the arena plus 2.4 % so the walls show at the edges
+
+
+def _block_counts(x):
+    if (not isinstance(x, (tuple, list)) or len(x) != 3
+            or any(isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= 4
+                   for n in x) or sum(x) < 1):
+        return "three integers (blocks of size 1, 2, 3), each in [0, 4], at least one block"
+    return None
+
+
+OPTIONS = {
+    "n_agents": Option(3, int_in(1, 6), "number of agents"),
+    "block_counts": Option((2, 2, 2), _block_counts, "blocks of size 1, 2 and 3"),
+    "arena_size": Option(ARENA_SIZE, float_in(12.0, 50.0), "side of the square arena"),
+    "goal_depth": Option(GOAL_DEPTH, float_in(1.0, 8.0), "depth of the goal strip"),
+    "max_steps": Option(1000, int_in(1, 100_000), "decisions before truncation"),
+    "rotate_arena": Option(True, is_bool, "put the goal on a random wall at each reset"),
+}
+
+#: Named presets: smaller versions of the same task for the training chapters.
+PRESETS = {
+    # A 15 x 15 arena with one block of each of sizes 1 and 2: the blocks are close to the goal,
+    # an episode is short, and cooperation (the size-2 block) is still needed.
+    "small": {"arena_size": 15.0, "block_counts": (1, 1, 0), "max_steps": 300},
+}
+
+
+class PushBlockEnv(ArenaEnv):
+    __doc__ = __doc__
+    NAME = "push_block"
+    OPTIONS = OPTIONS
+    PRESETS = PRESETS
+    KINDS = ("wall", "goal", "block1", "block2", "block3", "agent")
+    RL_CHANNELS = (Channel("self"), Channel("allies"),
+                   Channel("block", {"block1": 1 / 3, "block2": 2 / 3, "block3": 1.0}),
+                   Channel("goal", {"goal": 1.0}), Channel("wall", {"wall": 1.0}))
+    GT_CHANNELS = (Channel("agent"), Channel("goal", {"goal": 1.0}),
+                   Channel("block", {"block1": 1.0, "block2": 1.0, "block3": 1.0}))
+    RL_GRID = (RL_CELLS, RL_CELLS)
+    GT_GRID = (GT_CELLS, GT_CELLS)
+    AGENT_SHAPE = "box"
+    AGENT_SIZE = 1.0
+    AGENT_MASS = 10.0
+    AGENT_SPEED = 5.0
+    AGENT_PUSH = AGENT_PUSH
+
+    @classmethod
+    def _check_option_relations(cls, o):
+        n_objects = o["n_agents"] + sum(o["block_counts"])
+        spawn = o["arena_size"] / 2
+        # each object needs about a 3 x 3 clear box inside the spawn square
+        if n_objects * (2 * SPAWN_CLEARANCE) ** 2 > 0.9 * spawn ** 2:
+            raise ValueError(f"{n_objects} agents and blocks do not fit the spawn square of an "
+                             f"arena_size={o['arena_size']!r} arena; allowed: fewer objects or "
+                             f"a larger arena")
+        if o["goal_depth"] > o["arena_size"] / 4:
+            raise ValueError(f"option goal_depth={o['goal_depth']!r} is out of range; allowed: "
+                             f"at most a quarter of arena_size ({o['arena_size'] / 4})")
+
+    def _configure(self):
+        o = self.options
+        self.n_agents = o["n_agents"]
+        self.half = o["arena_size"] / 2
+        self.max_steps = o["max_steps"]
+        self.time_penalty_per_step = -0.5 / self.max_steps
+        self.rl_cell_size = o["arena_size"] * GRID_MARGIN / RL_CELLS
+        self.gt_cell_size = o["arena_size"] * GRID_MARGIN / GT_CELLS
+
+    # -- layout -----------------------------------------------------------------------------
+    def _build(self, rng):
+        world, o = self._world, self.options
+        half, depth = self.half, o["goal_depth"]
+        self.quarter_turns = int(rng.integers(4)) if o["rotate_arena"] else 0
+        rot = rotation(self.quarter_turns)
+        self.goal_normal = rot @ np.array([0.0, -1.0])  # points from the arena into the goal
+        # Walls and goal strip in the canonical layout (goal south), then rotated.
+        t = WALL_THICKNESS
+        canonical = [((0.0, half + t / 2), (2 * half + 2 * t, t)),
+                     ((0.0, -half - t / 2), (2 * half + 2 * t, t)),
+                     ((half + t / 2, 0.0), (t, 2 * half)),
+                     ((-half - t / 2, 0.0), (t, 2 * half))]
+        self.walls = []
+        for c, (w, h) in canonical:
+            c = rot @ np.array(c)
+            if self.quarter_turns % 2:
+                w, h = h, w
+            world.add_static_box(c, (w, h))
+            self.walls.append((tuple(c), (w, h)))
+        goal_c = rot @ np.array([0.0, -half + depth / 2])
+        goal_wh = (2 * half, depth) if self.quarter_turns % 2 == 0 else (depth, 2 * half)
+        world.add_static_box(goal_c, goal_wh, collision_type=CT_GOAL, sensor=True)
+        self.goal = (tuple(goal_c), goal_wh)
+        world.record_contacts("block_in_goal", CT_BLOCK, CT_GOAL, solid=False)
+        # Spawn blocks (largest first, they are the hardest to place) and agents.
+        sizes = [k for k in BLOCK_SIZES[::-1] for _ in range(o["block_counts"][k - 1])]
+        radii = [max(SPAWN_CLEARANCE, k / 2 * math.sqrt(2)) for k in sizes]
+        radii += [SPAWN_CLEARANCE] * self.n_agents
+        centers = self._spawn_points(rng, radii, half / 2)
+        self.blocks = {}  # shape -> (body, size)
+        self._block_arrays = None
+        for (x, y), size in zip(centers, sizes):
+            body = world.add_sliding_body(
+                "box", float(size), BLOCK_MASS[size], (x, y), float(rng.uniform(0, 2 * np.pi)),
+                friction_force=BLOCK_FRICTION_IN_PUSHES[size] * AGENT_PUSH,
+                friction_torque=BLOCK_FRICTION_IN_PUSHES[size] * AGENT_PUSH * size / 3,
+                collision_type=CT_BLOCK)
+            self.blocks[next(iter(body.shapes))] = (body, size)
+        for i, (x, y) in enumerate(centers[len(sizes):]):
+            body, control = world.add_agent("box", self.AGENT_SIZE, self.AGENT_MASS,
+                                            self.AGENT_PUSH, (x, y),
+                                            float(rng.uniform(-np.pi, np.pi)))
+            self._bodies[i], self._controls[i] = body, control
+
+    @staticmethod
+    def _spawn_points(rng, radii, half_square, tries=2000):
+        """Centres in ``[-half_square, half_square]^2``, each clear of the others (Chebyshev
+        distance at least the sum of their clearance radii)."""
+        placed = []
+        for r in radii:
+            for _ in range(tries):
+                p = rng.uniform(-half_square, half_square, size=2)
+                if all(max(abs(p[0] - q[0]), abs(p[1] - q[1])) >= r + rq for q, rq in placed):
+                    placed.append((p, r))
+                    break
+            else:
+                raise RuntimeError(f"could not place {len(radii)} objects clear of each other "
+                                   f"in a {2 * half_square} square")
+        return [tuple(p) for p, _ in placed]
+
+    def _static_footprints(self):
+        boxes = [("wall", c, wh, 0.0) for c, wh in self.walls]
+        boxes.append(("goal", self.goal[0], self.goal[1], 0.0))
+        return Footprints.build(self.KINDS, boxes)
+
+    def _dynamic_footprints(self, agent_poses):
+        agents = self._agent_parts(agent_poses)
+        if not self.blocks:
+            return Footprints(self.KINDS, **agents)
+        blocks = [(*body.position, body.angle) for body, _ in self.blocks.values()]
+        blocks = np.array(blocks)
+        if self._block_arrays is None:  # sizes change only when a block scores
+            sizes = np.array([size for _, size in self.blocks.values()], dtype=np.float64)
+            self._block_arrays = (np.repeat(sizes[:, None] / 2, 2, axis=1),
+                                  np.array([self.KINDS.index(f"block{int(k)}") for k in sizes]))
+        half, kind = self._block_arrays
+        cat = np.concatenate
+        return Footprints(
+            self.KINDS, box_center=cat([blocks[:, :2], agents["box_center"]]),
+            box_half=cat([half, agents["box_half"]]), box_angle=cat([blocks[:, 2],
+                                                                    agents["box_angle"]]),
+            box_kind=cat([kind, agents["box_kind"]]),
+            box_agent=cat([np.full(len(kind), -1), agents["box_agent"]]))
+
+    # -- rules ------------------------------------------------------------------------------
+    def _resolve_events(self):
+        reward, events = 0.0, []
+        for kind, block_shape, _goal in self._world.pop_events():
+            if block_shape in self.blocks:  # a block can touch twice within one decision
+                body, size = self.blocks.pop(block_shape)
+                self._block_arrays = None
+                self._world.remove_body(body)
+                reward += float(size)
+                events.append(f"block{size}_in_goal")
+        return reward, events, [], not self.blocks
+
+    # -- for heuristics and cameras ---------------------------------------------------------
+    def block_states(self) -> list[tuple[np.ndarray, float, int]]:
+        """``(position, angle, size)`` of every block still in play."""
+        return [(np.array(body.position), body.angle, size)
+                for body, size in self.blocks.values()]
+
+    @property
+    def physics_steps(self) -> int:
+        """Physics steps so far in this episode (the paper's unit is this / 10)."""
+        return self.num_steps * SUBSTEPS

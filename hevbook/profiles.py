@@ -1,0 +1,108 @@
+"""Run profiles and seeding: the one place that says how big things are.
+
+Every chapter, test and command reads its sizes from a profile instead of literals, so the same
+notebook runs in CI in seconds, in the built book in minutes, and at the paper's scale on a GPU.
+
+=========  =====================================================================================
+profile    meant for
+=========  =====================================================================================
+``ci``     the notebook tests: each chapter in at most 90 s on 2 CPU cores
+``book``   the default: what the built book shows, at most 5 minutes a chapter on a laptop CPU
+``paper``  the paper's scale, for a GPU machine; never run in CI
+=========  =====================================================================================
+
+The active profile is read from the ``HEVBOOK_PROFILE`` environment variable (default ``book``).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+PROFILE_ENV_VAR = "HEVBOOK_PROFILE"
+DEFAULT_PROFILE = "book"
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Sizes that depend on how much compute a run may spend.
+
+    Attributes:
+        name: ``ci``, ``book`` or ``paper``.
+        episodes: episodes per policy when a chapter compares policies (random, heuristic).
+        soak_steps: random-action steps per env in soak checks.
+        animation_steps: decisions shown in an episode animation.
+        animation_stride: keep every n-th frame of an animation.
+        bench_steps: env steps per measurement in ``hevbook bench envs``.
+    """
+
+    name: str
+    episodes: int
+    soak_steps: int
+    animation_steps: int
+    animation_stride: int
+    bench_steps: int
+
+
+PROFILES: dict[str, Profile] = {
+    "ci": Profile("ci", episodes=2, soak_steps=300, animation_steps=40, animation_stride=4,
+                  bench_steps=300),
+    "book": Profile("book", episodes=6, soak_steps=2_000, animation_steps=160, animation_stride=2,
+                    bench_steps=2_000),
+    "paper": Profile("paper", episodes=100, soak_steps=20_000, animation_steps=400,
+                     animation_stride=1, bench_steps=10_000),
+}
+
+
+def get_profile(name: str | None = None) -> Profile:
+    """Return the named profile, or the one ``HEVBOOK_PROFILE`` selects.
+
+    Args:
+        name: ``ci``, ``book`` or ``paper``; ``None`` reads the environment variable.
+
+    Raises:
+        ValueError: if the name is not one of the profiles.
+    """
+    if name is None:
+        name = os.environ.get(PROFILE_ENV_VAR, DEFAULT_PROFILE)
+    if name not in PROFILES:
+        source = f" (from ${PROFILE_ENV_VAR})" if name == os.environ.get(PROFILE_ENV_VAR) else ""
+        raise ValueError(f"unknown profile {name!r}{source}; allowed: {sorted(PROFILES)}")
+    return PROFILES[name]
+
+
+def profile_table() -> list[dict]:
+    """All profiles as rows of a table (for the book's how-to-run page)."""
+    return [{f.name: getattr(p, f.name) for f in fields(p)} for p in PROFILES.values()]
+
+
+def seed_everything(seed: int, envs=()) -> np.random.Generator:
+    """Seed python's ``random``, numpy, torch (when installed) and the given envs.
+
+    Args:
+        seed: a non-negative integer.
+        envs: PettingZoo envs to ``reset(seed=seed)``.
+
+    Returns:
+        A fresh ``numpy.random.Generator`` seeded with ``seed``, for code that wants its own stream.
+
+    Raises:
+        ValueError: if ``seed`` is not a non-negative integer.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    seed = int(seed)
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    try:
+        import torch
+    except ImportError:  # torch is a dependency, but the envs do not need it
+        pass
+    else:
+        torch.manual_seed(seed)
+    for env in envs:
+        env.reset(seed=seed)
+    return np.random.default_rng(seed)

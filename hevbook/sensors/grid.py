@@ -1,0 +1,401 @@
+"""Grid sensors: top-down occupancy grids in the world, ego and ego-forward frames.
+
+A grid is ``H x W`` square cells of side ``cell_size`` laid around a *pose* ``(x, y, theta)``: the
+grid's "up" (row 0 is the top row) points along ``theta`` and its centre sits at ``(x, y)``.
+
+===============  ======================================================  =======================
+frame            pose of the grid                                        paper's name
+===============  ======================================================  =======================
+``world``        the arena centre, up = north; the same for every agent  Herd's Eye View (HEV)
+``ego``          the agent, up = the agent's heading                     BEV, ego-centric
+``ego_forward``  the agent moved forward by ``forward_offset``, up =     BEV, ego-forward
+                 heading, so the agent sits near the rear edge
+===============  ======================================================  =======================
+
+Objects are *footprints*: oriented boxes and discs on the floor, each of a *kind* (``"block2"``,
+``"wall"``, ``"agent"``, ...). A cell is set when any part of a footprint covers it (REFERENCE.md
+section 6), which is decided exactly with the separating-axis test of the square cell against the
+box (or the clamped distance to the disc). The test is convex, so within one grid row the covered
+cells form one interval whose ends have a closed form: the rasteriser computes, for every
+(pose, footprint, row), that interval with numpy and writes the covered cells in one fancy
+assignment. No Python loop runs over cells, rows or footprints, and all agents' grids are drawn
+in one call.
+
+Channels map kinds to values, for example ``Channel("block", {"block1": 1/3, "block2": 2/3,
+"block3": 1.0})``; where footprints of one channel overlap, the largest value wins. Agents are
+special: the channel names ``"self"`` and ``"allies"`` select the observing agent and the others,
+``"agent"`` selects all of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FRAMES = ("world", "ego", "ego_forward")
+AGENT_CHANNELS = ("self", "allies", "agent")
+_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One grid channel: which footprint kinds it shows, and with what value.
+
+    Args:
+        name: the channel's name; ``"self"``, ``"allies"`` and ``"agent"`` are agent channels and
+            take no kinds.
+        kinds: ``{kind: value}``; values in (0, 1].
+    """
+
+    name: str
+    kinds: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.name in AGENT_CHANNELS:
+            if self.kinds:
+                raise ValueError(f"agent channel {self.name!r} takes no kinds, got {self.kinds}")
+        elif not self.kinds:
+            raise ValueError(f"channel {self.name!r} needs at least one kind")
+        for kind, value in self.kinds.items():
+            if not 0.0 < float(value) <= 1.0:
+                raise ValueError(f"value of kind {kind!r} in channel {self.name!r} must be in "
+                                 f"(0, 1], got {value!r}")
+
+
+_NO_CENTER = np.zeros((0, 2))
+_NO_VALUE = np.zeros(0)
+_NO_INDEX = np.zeros(0, dtype=np.int64)
+
+
+@dataclass
+class Footprints:
+    """What lies on the floor at one instant, as arrays (world coordinates, radians).
+
+    Boxes: ``box_center (N, 2)``, ``box_half (N, 2)`` half extents along the box's own axes,
+    ``box_angle (N,)``, ``box_kind (N,)`` indices into ``kinds``, ``box_agent (N,)`` agent index
+    or -1. Discs: ``disc_center (M, 2)``, ``disc_radius (M,)``, ``disc_kind (M,)``,
+    ``disc_agent (M,)``.
+    """
+
+    kinds: tuple
+    box_center: np.ndarray = field(default_factory=lambda: _NO_CENTER)
+    box_half: np.ndarray = field(default_factory=lambda: _NO_CENTER)
+    box_angle: np.ndarray = field(default_factory=lambda: _NO_VALUE)
+    box_kind: np.ndarray = field(default_factory=lambda: _NO_INDEX)
+    box_agent: np.ndarray = field(default_factory=lambda: _NO_INDEX)
+    disc_center: np.ndarray = field(default_factory=lambda: _NO_CENTER)
+    disc_radius: np.ndarray = field(default_factory=lambda: _NO_VALUE)
+    disc_kind: np.ndarray = field(default_factory=lambda: _NO_INDEX)
+    disc_agent: np.ndarray = field(default_factory=lambda: _NO_INDEX)
+
+    @classmethod
+    def build(cls, kinds, boxes=(), discs=()) -> "Footprints":
+        """Footprints from lists of boxes ``(kind, (x, y), (w, h), angle[, agent])`` and discs
+        ``(kind, (x, y), radius[, agent])``; handy in tests and figures."""
+        kinds = tuple(kinds)
+        kind_index = {k: i for i, k in enumerate(kinds)}
+        b = [(kind_index[k], *c, w / 2, h / 2, a, (rest[0] if rest else -1))
+             for k, c, (w, h), a, *rest in boxes]
+        d = [(kind_index[k], *c, r, (rest[0] if rest else -1)) for k, c, r, *rest in discs]
+        b = np.array(b, dtype=np.float64).reshape(-1, 7)
+        d = np.array(d, dtype=np.float64).reshape(-1, 5)
+        return cls(kinds, b[:, 1:3], b[:, 3:5], b[:, 5], b[:, 0].astype(np.int64),
+                   b[:, 6].astype(np.int64), d[:, 1:3], d[:, 3], d[:, 0].astype(np.int64),
+                   d[:, 4].astype(np.int64))
+
+    @staticmethod
+    def concat(parts: list["Footprints"]) -> "Footprints":
+        """Join footprints that share the same ``kinds``."""
+        kinds = parts[0].kinds
+        cat = np.concatenate
+        return Footprints(kinds, *(cat([getattr(p, name) for p in parts]) for name in (
+            "box_center", "box_half", "box_angle", "box_kind", "box_agent",
+            "disc_center", "disc_radius", "disc_kind", "disc_agent")))
+
+
+def _row_intervals_boxes(u, v, cos_a, sin_a, h1, h2, n_rows):
+    """Per row, the open interval of ``dx = c + 0.5 - u`` for which cell (row, c) meets the box.
+
+    Inputs are (P, N) (or broadcast to it) in cell units; returns ``lo, hi`` of shape
+    (P, N, n_rows); an empty interval has ``hi <= lo``.
+
+    The separating-axis test of the unit cell against the box has four axes: the cell's own
+    (the box's bounding box, ``|dx| < ex``, ``|dv| < ey``) and the box's two, where
+    ``|k dx + m dv| < t`` is the interval ``dx in (-m/k dv - t/|k|, -m/k dv + t/|k|)``.
+    """
+    ac, as_ = np.abs(cos_a), np.abs(sin_a)
+    ex = (h1 * ac + h2 * as_ + 0.5)[..., None]  # bounding-box half extents, widened by the cell
+    ey = h1 * as_ + h2 * ac + 0.5
+    widen = 0.5 * (ac + as_)
+    # A zero coefficient (an axis-aligned box) becomes a tiny one: the interval is then either
+    # astronomically wide or empty, which is the right answer in both cases.
+    k1 = np.where(ac < 1e-12, 1e-12, ac)
+    k2 = np.where(as_ < 1e-12, 1e-12, as_)
+    s1 = (np.sign(cos_a) * sin_a / k1)[..., None]  # m1/k1 for axis e1 = (cos a, sin a)
+    s2 = (-np.sign(sin_a) * cos_a / k2)[..., None]  # m2/k2 for axis e2 = (-sin a, cos a)
+    w1 = ((h1 + widen) / k1)[..., None]
+    w2 = ((h2 + widen) / k2)[..., None]
+    dv = (np.arange(n_rows) + 0.5) - v[..., None]  # (P, N, R)
+    c1 = dv * s1
+    c2 = dv * s2
+    lo = np.maximum(np.maximum(-w1 - c1, -w2 - c2), -ex)
+    hi = np.minimum(np.minimum(w1 - c1, w2 - c2), ex)
+    hi[np.abs(dv) >= ey[..., None]] = -np.inf
+    return lo, hi
+
+
+def _row_intervals_discs(v, radius, n_rows):
+    """Per row, the open interval of ``c + 0.5 - u`` for which cell (row, c) meets the disc."""
+    dv = (np.arange(n_rows) + 0.5) - v[..., None]
+    dy = np.maximum(np.abs(dv) - 0.5, 0.0)
+    r2 = (radius ** 2)[:, None] - dy ** 2
+    half = np.where(r2 > 0, 0.5 + np.sqrt(np.maximum(r2, 0.0)), -np.inf)
+    return -half, half
+
+
+def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int], cell_size: float,
+              box_layer: np.ndarray, box_value: np.ndarray, disc_layer: np.ndarray,
+              disc_value: np.ndarray, n_layers: int) -> np.ndarray:
+    """Draw footprints into grids at the given poses.
+
+    Args:
+        footprints: the scene.
+        poses: ``(P, 3)`` grid poses ``(x, y, theta)``: centre and direction of "up".
+        shape: ``(H, W)`` cells.
+        cell_size: side of a cell in world units.
+        box_layer, disc_layer: the output layer of each footprint, -1 to skip it.
+        box_value, disc_value: the value written for each footprint; footprints that share a
+            layer must share a value (the order of overlapping writes is not defined).
+        n_layers: number of output layers.
+
+    Returns:
+        ``(P, n_layers, H, W)`` float32 grids.
+    """
+    H, W = shape
+    out = np.zeros((poses.shape[0], n_layers, H, W), dtype=np.float32)
+    ox, oy, th = poses[:, 0:1], poses[:, 1:2], poses[:, 2:3]
+    up_x, up_y = np.cos(th) / cell_size, np.sin(th) / cell_size  # (P, 1), per cell
+    for centers, layer, value, is_box in (
+            (footprints.box_center, box_layer, box_value, True),
+            (footprints.disc_center, disc_layer, disc_value, False)):
+        if layer.size == 0:
+            continue
+        if layer.min() < 0:
+            keep = layer >= 0
+            if not keep.any():
+                continue
+            centers, layer, value = centers[keep], layer[keep], value[keep]
+        else:
+            keep = slice(None)
+        dx = centers[:, 0] - ox  # (P, N)
+        dy = centers[:, 1] - oy
+        # right = (up_y, -up_x); u grows to the right (columns), v downwards (rows).
+        u = (dx * up_y - dy * up_x) + W / 2
+        v = H / 2 - (dx * up_x + dy * up_y)
+        if is_box:
+            half = footprints.box_half[keep] / cell_size
+            a = th - (footprints.box_angle[keep] + np.pi / 2)
+            lo, hi = _row_intervals_boxes(u, v, np.cos(a), np.sin(a), half[:, 0], half[:, 1], H)
+        else:
+            lo, hi = _row_intervals_discs(v, footprints.disc_radius[keep] / cell_size, H)
+        # open interval of c + 0.5 - u  ->  integer columns c
+        base = u[..., None] - 0.5
+        with np.errstate(invalid="ignore"):
+            c_lo = np.maximum(np.floor(base + lo) + 1, 0)
+            c_hi = np.minimum(np.ceil(base + hi) - 1, W - 1)
+            p_idx, n_idx, r_idx = np.nonzero(c_hi >= c_lo)  # False where an end is nan
+        if p_idx.size == 0:
+            continue
+        start = c_lo[p_idx, n_idx, r_idx].astype(np.int64)
+        count = c_hi[p_idx, n_idx, r_idx].astype(np.int64) - start + 1
+        row_base = ((p_idx * n_layers + layer[n_idx]) * H + r_idx) * W + start
+        ends = np.cumsum(count)
+        flat = np.arange(ends[-1]) + np.repeat(row_base - (ends - count), count)
+        out.reshape(-1)[flat] = np.repeat(value[n_idx].astype(np.float32), count)
+    return out
+
+
+class GridSensor:
+    """A top-down grid of ``H x W`` cells in one of three frames.
+
+    Args:
+        frame: ``"world"``, ``"ego"`` or ``"ego_forward"``.
+        shape: ``(H, W)`` cells; ``H`` runs along "up" (north or the agent's heading).
+        cell_size: side of one cell in world units.
+        channels: the channels, in order (see :class:`Channel`).
+        kinds: every footprint kind the scene may contain, in the order of
+            :attr:`Footprints.kinds`.
+        center: the world-frame grid's centre (the arena's centre); ignored by ego frames.
+        forward_offset: how far ahead of the agent the ego-forward grid's centre lies, in world
+            units; default 0.4 of the grid's length, so the agent sits a tenth of the length
+            from the rear edge.
+
+    Raises:
+        ValueError: for an unknown frame, a non-positive size, an unknown or repeated kind.
+    """
+
+    def __init__(self, frame: str, shape: tuple[int, int], cell_size: float, channels,
+                 kinds, center=(0.0, 0.0), forward_offset: float | None = None):
+        if frame not in FRAMES:
+            raise ValueError(f"unknown frame {frame!r}; allowed: {list(FRAMES)}")
+        shape = tuple(int(s) for s in shape)
+        if len(shape) != 2 or min(shape) < 1:
+            raise ValueError(f"grid shape must be two positive integers, got {shape!r}")
+        if not cell_size > 0:
+            raise ValueError(f"cell_size must be positive, got {cell_size!r}")
+        self.frame = frame
+        self.shape = shape
+        self.cell_size = float(cell_size)
+        self.channels = tuple(channels)
+        self.kinds = tuple(kinds)
+        self.center = np.asarray(center, dtype=np.float64)
+        length = shape[0] * self.cell_size
+        if forward_offset is None:
+            forward_offset = 0.4 * length if frame == "ego_forward" else 0.0
+        if frame != "ego_forward" and forward_offset != 0.0:
+            raise ValueError(f"forward_offset applies to the ego_forward frame only, got "
+                             f"{forward_offset!r} for frame {frame!r}")
+        self.forward_offset = float(forward_offset)
+        names = [c.name for c in self.channels]
+        if len(set(names)) != len(names):
+            raise ValueError(f"channel names must be unique, got {names}")
+        # Each non-agent kind goes to one layer. A channel's first value is drawn straight into
+        # the channel's own layer; each further value of a channel gets an extra layer that is
+        # max-combined into the channel afterwards, so overlapping writes never need ordering.
+        # After those come one layer per agent index, from which self / allies / agent are made.
+        self._kind_layer = np.full(len(self.kinds), -1, dtype=np.int64)
+        self._kind_value = np.zeros(len(self.kinds), dtype=np.float64)
+        self._extra_layers: list[tuple[int, int]] = []  # (channel, layer)
+        n_layers = len(self.channels)
+        for ci, ch in enumerate(self.channels):
+            value_layer = {}
+            for kind, value in ch.kinds.items():
+                if kind not in self.kinds:
+                    raise ValueError(f"channel {ch.name!r} names unknown kind {kind!r}; "
+                                     f"allowed: {list(self.kinds)}")
+                k = self.kinds.index(kind)
+                if self._kind_layer[k] >= 0:
+                    raise ValueError(f"kind {kind!r} appears in more than one channel")
+                value = float(value)
+                if value not in value_layer:
+                    if value_layer:
+                        value_layer[value] = n_layers
+                        self._extra_layers.append((ci, n_layers))
+                        n_layers += 1
+                    else:
+                        value_layer[value] = ci
+                self._kind_layer[k] = value_layer[value]
+                self._kind_value[k] = value
+        self._n_value_layers = n_layers
+        self._agent_channels = {c.name: i for i, c in enumerate(self.channels)
+                                if c.name in AGENT_CHANNELS}
+
+    @property
+    def n_channels(self) -> int:
+        return len(self.channels)
+
+    @property
+    def channel_names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.channels)
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        """``(channels, H, W)``."""
+        return (self.n_channels, *self.shape)
+
+    def poses(self, agent_poses: np.ndarray) -> np.ndarray:
+        """The grid pose ``(x, y, theta)`` for each agent pose ``(x, y, heading)``."""
+        agent_poses = np.asarray(agent_poses, dtype=np.float64).reshape(-1, 3)
+        if self.frame == "world":
+            pose = np.array([self.center[0], self.center[1], np.pi / 2])
+            return np.broadcast_to(pose, agent_poses.shape).copy()
+        poses = agent_poses.copy()
+        if self.forward_offset:
+            poses[:, 0] += self.forward_offset * np.cos(poses[:, 2])
+            poses[:, 1] += self.forward_offset * np.sin(poses[:, 2])
+        return poses
+
+    def cell_centers(self, pose) -> np.ndarray:
+        """World coordinates ``(H, W, 2)`` of the cell centres of a grid at ``pose``."""
+        x, y, th = pose
+        H, W = self.shape
+        right = (np.arange(W) + 0.5 - W / 2) * self.cell_size
+        up = (H / 2 - np.arange(H) - 0.5) * self.cell_size
+        R, U = np.meshgrid(right, up)
+        return np.stack([x + R * np.sin(th) + U * np.cos(th),
+                         y - R * np.cos(th) + U * np.sin(th)], axis=-1)
+
+    def observe(self, footprints: Footprints, agent_poses: np.ndarray, observers=None,
+                static: Footprints | None = None) -> np.ndarray:
+        """The grids of the observing agents.
+
+        Args:
+            footprints: the scene (or its moving part, when ``static`` is given); agent
+                footprints carry their agent index.
+            agent_poses: ``(n_agents, 3)`` pose of every agent index (removed agents included;
+                their footprints are simply absent).
+            observers: agent indices to observe for, default all.
+            static: footprints that do not move during an episode (walls, goal). The world
+                frame draws them once and reuses that drawing while the same object is passed.
+
+        Returns:
+            ``(len(observers), C, H, W)`` float32.
+        """
+        if footprints.kinds != self.kinds:
+            raise ValueError(f"footprint kinds {footprints.kinds} differ from the sensor's "
+                             f"{self.kinds}")
+        agent_poses = np.asarray(agent_poses, dtype=np.float64).reshape(-1, 3)
+        n_agents = agent_poses.shape[0]
+        observers = np.arange(n_agents) if observers is None else np.asarray(observers, int)
+        n_obs = len(observers)
+        C = self.n_channels
+        first_agent = self._n_value_layers
+        n_layers = first_agent + (n_agents if self._agent_channels else 0)
+        if self.frame == "world":
+            grids = self._draw(footprints, self.poses(agent_poses[:1]), n_layers)
+            if static is not None:
+                if getattr(self, "_static_src", None) is not static:
+                    self._static_src = static
+                    self._static_grid = self._draw(static, self.poses(agent_poses[:1]), n_layers)
+                np.maximum(grids, self._static_grid, out=grids)
+        else:
+            if static is not None:
+                footprints = Footprints.concat([static, footprints])
+            grids = self._draw(footprints, self.poses(agent_poses[observers]), n_layers)
+        for ci, layer in self._extra_layers:
+            np.maximum(grids[:, ci], grids[:, layer], out=grids[:, ci])
+        if self.frame == "world" and n_obs > 1:
+            grids = np.repeat(grids, n_obs, axis=0)
+        if not self._agent_channels:
+            return grids
+        instances = grids[:, first_agent:]  # (n_obs, n_agents, H, W)
+        obs = grids[:, :C]
+        rows = np.arange(n_obs)
+        if "self" in self._agent_channels:
+            obs[:, self._agent_channels["self"]] = instances[rows, observers]
+        if "allies" in self._agent_channels:
+            mine = instances[rows, observers].copy()
+            instances[rows, observers] = 0.0
+            obs[:, self._agent_channels["allies"]] = instances.max(axis=1)
+            instances[rows, observers] = mine
+        if "agent" in self._agent_channels:
+            obs[:, self._agent_channels["agent"]] = instances.max(axis=1)
+        return np.ascontiguousarray(obs)
+
+    def _draw(self, fp: Footprints, poses: np.ndarray, n_layers: int):
+        """Rasterise footprints into the value layers plus one layer per agent index."""
+        is_box_agent, is_disc_agent = fp.box_agent >= 0, fp.disc_agent >= 0
+        agent_layer = self._n_value_layers if self._agent_channels else None
+        if agent_layer is not None:
+            box_layer = np.where(is_box_agent, agent_layer + fp.box_agent,
+                                 self._kind_layer[fp.box_kind])
+            disc_layer = np.where(is_disc_agent, agent_layer + fp.disc_agent,
+                                  self._kind_layer[fp.disc_kind])
+        else:
+            box_layer = np.where(is_box_agent, -1, self._kind_layer[fp.box_kind])
+            disc_layer = np.where(is_disc_agent, -1, self._kind_layer[fp.disc_kind])
+        box_value = np.where(is_box_agent, 1.0, self._kind_value[fp.box_kind])
+        disc_value = np.where(is_disc_agent, 1.0, self._kind_value[fp.disc_kind])
+        return rasterize(fp, poses, self.shape, self.cell_size, box_layer, box_value,
+                         disc_layer, disc_value, n_layers)
