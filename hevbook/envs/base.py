@@ -212,6 +212,7 @@ class ArenaEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self.num_steps = 0
         self._ended = False
+        self.success = False  # set by the env when the task is done
         self._alive = np.ones(self.n_agents, dtype=bool)
         self._bodies: list = [None] * self.n_agents
         self._controls: list = [None] * self.n_agents
@@ -306,6 +307,7 @@ class ArenaEnv(ParallelEnv):
     def _apply_action(self, i: int, action) -> None:
         """Set the agent's commanded velocity and heading change for the next decision."""
         body, control = self._bodies[i], self._controls[i]
+        control.position = body.position  # only its velocity matters; keep it with the agent
         speed = self.AGENT_SPEED
         if self.frame == "world":
             ns, ew = int(action[0]), int(action[1])

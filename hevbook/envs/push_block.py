@@ -77,9 +77,9 @@ OPTIONS = {
 
 #: Named presets: smaller versions of the same task for the training chapters.
 PRESETS = {
-    # A 15 x 15 arena with one block of each of sizes 1 and 2: the blocks are close to the goal,
-    # an episode is short, and cooperation (the size-2 block) is still needed.
-    "small": {"arena_size": 15.0, "block_counts": (1, 1, 0), "max_steps": 300},
+    # A 15 x 15 arena (goal 3 deep) with one block each of sizes 1 and 2: the blocks start close
+    # to the goal, an episode is short, and cooperation (the size-2 block) is still needed.
+    "small": {"arena_size": 15.0, "goal_depth": 3.0, "block_counts": (1, 1, 0), "max_steps": 300},
 }
 
 
@@ -219,7 +219,8 @@ class PushBlockEnv(ArenaEnv):
                 self._world.remove_body(body)
                 reward += float(size)
                 events.append(f"block{size}_in_goal")
-        return reward, events, [], not self.blocks
+        self.success = not self.blocks
+        return reward, events, [], self.success
 
     # -- for heuristics and cameras ---------------------------------------------------------
     def block_states(self) -> list[tuple[np.ndarray, float, int]]:

@@ -1,0 +1,476 @@
+"""Planar Construction: six disc agents push pucks onto target points in a stadium.
+
+===================  ==========================================================================
+Import               ``hevbook.make_env("planar_construction", frame=...)``
+Agents               6 (``agent_0`` .. ``agent_5``), discs of radius 1.5
+Action space         ``world``: ``MultiDiscrete([3, 3])``; ``ego``, ``ego_forward``: ``Discrete(7)``
+Observation          ``Box(0, 1, (5, 32, 64), float32)``: target, puck (placed 0.5), self,
+                     allies, wall; cells of 1.28, rows along "up" (north or the heading)
+State                ``Box(0, 1, (4, 32, 64), float32)``: target, puck, agent, wall (world frame)
+Ground truth         puck, agent at 64 x 128 cells of 0.64 (REFERENCE.md section 6)
+===================  ==========================================================================
+
+**Task** (REFERENCE.md section 5; Strickland and Vardy's planar construction, as the paper's
+authors rebuilt it in Unity). A stadium arena, 70 long (east-west) and 40 wide: a straight section
+30 long between two half-disc caps of radius 20. Each episode draws a number of pucks uniformly
+from ``[min_pucks, max_pucks]`` (2 to 16, the paper) and about 1.5 times as many target points
+(rounded half up), uniform in the arena at least ``TARGET_MARGIN`` from the wall. A puck's target
+is whichever target point is nearest to it now, so several pucks may share one. Start states have
+no puck within ``distance_threshold`` of a target, no overlapping agents or pucks, and everything
+inside the stadium; agents start at random headings.
+
+**Placement latching.** A puck is *placed* the first time it comes within ``distance_threshold``
+of any target point; it stays placed for the rest of the episode, wherever it is pushed later.
+A placed puck stays on the floor: it is still an obstacle and still pushable (the original leaves
+it there too, and a construction that vanished would not be one), and it stays visible, at half
+value in the ``puck`` channel, so a policy can tell finished work from unfinished. The test runs
+once per decision; a puck moves about 0.3 u in a decision, well under the smallest threshold.
+
+**Rewards.** Each newly placed puck gives the team ``12 / n_pucks`` (12 in an episode where every
+puck is placed, as in Push Block); every physics step costs ``1 / (5 max_steps)``, so every
+decision costs ``1 / max_steps`` and a whole episode of doing nothing scores -1. Every agent's
+reward is the group reward.
+
+**Termination and truncation.** The episode terminates when every puck is placed, and is
+truncated after ``max_steps`` decisions: 1,000 by default (5,000 physics steps, the limit of the
+other two envs). The original's limit is unknown; the paper's Table 3 episode lengths for this
+env (177 to 240, probably physics steps / 10, i.e. about 350 to 480 decisions) fit well inside
+1,000 decisions with their spread, while an agent needs about 230 decisions to cross the arena.
+
+**No arena rotation.** Push Block and Dungeon Escape rotate their square arena so that the goal
+side is random; here the targets are already random every episode and the stadium is symmetric,
+so there is no ``rotate_arena`` option (passing one raises ``ValueError``).
+
+**Grids.** The world grid is 32 rows (north-south) by 64 columns (east-west), the paper's 32 x 64,
+with cells of 1.28: the arena's 40 x 70 plus 2.4 % so that the straight walls show in the edge
+rows (with cells of exactly 1.25 they would lie just outside the grid). The ego frames use the
+same 32 x 64 shape with the rows along the agent's heading, so the three frames see the same
+number of cells; the ego grid therefore reaches 20.5 ahead and behind and 41 to each side.
+Target points are drawn as discs of radius ``TARGET_RADIUS`` (the paper's pictures show small
+target markers, not the threshold circle, which depends on the curriculum stage).
+
+**Pieces and colours.** Walls and floor are six pieces (:data:`PIECES`): the north and south
+straight walls, the west and east caps, the west and east halves of the floor. ``env.pieces``
+gives each piece's polygons in world coordinates (a wall piece: one quadrilateral per wall box;
+a floor piece: one convex polygon reaching the walls' inner faces) and its height;
+``env.piece_colors`` is a ``(6, 3)`` ``uint8`` array of their RGB colours in that order. With
+``randomize_colors`` every reset and every step draws six new colours (the paper's domain
+randomisation for the camera data), from a generator seeded by the episode's seed; otherwise the
+colours are the fixed :data:`PIECE_COLORS`. The option does not change the layouts drawn.
+
+**Agent vector.** The authors' agents also saw a 4-vector (velocity, distance and angle to the
+nearest target); it is not part of the observation here, so that the grid frame is the only
+difference between compared agents, but :meth:`PlanarConstructionEnv.agent_vectors` computes it.
+
+**Options** (``make_env`` keywords; defaults are the paper's): see :data:`OPTIONS`.
+Presets: ``small`` and the curriculum stages ``stage0`` .. ``stage3``: see :data:`PRESETS` and
+:func:`curriculum`.
+
+Version history: v0 (hevbook 0.1.0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..sensors.grid import Channel, Footprints
+from ..sim.world import CT_PUCK, SUBSTEPS
+from .base import ArenaEnv, Option, float_in, int_in, is_bool
+
+ARENA_LENGTH = 70.0  # east-west, overall (REFERENCE.md section 5)
+ARENA_WIDTH = 40.0  # north-south (REFERENCE.md section 5)
+CAP_RADIUS = ARENA_WIDTH / 2  # radius of the two half-disc caps (REFERENCE.md section 5)
+HALF_STRAIGHT = (ARENA_LENGTH - ARENA_WIDTH) / 2  # the straight section is 30 long
+CAP_SEGMENTS = 16  # design: wall boxes per cap; the polygon bulges < 0.1 beyond the circle
+WALL_THICKNESS = 1.0  # design, as Push Block
+WALL_HEIGHT = 2.0  # design, for the cameras: a 1.35-high camera sees the wall's colour
+AGENT_RADIUS = 1.5  # REFERENCE.md section 2
+AGENT_MASS = 10.0  # REFERENCE.md section 2
+#: u/s; design. The original's drive is a third of the other envs' (1 u/s gained per physics
+#: step, not 3), which in our model would be about 5/3 u/s against Push Block's 5; we take 3 u/s,
+#: so that the arena, nearly three times as long, is crossed in about 230 decisions.
+AGENT_SPEED = 3.0
+AGENT_PUSH = 300.0  # N; design: 3 u/s within one decision when free, 60 x a puck's friction
+PUCK_RADIUS = 1.5  # REFERENCE.md section 5
+PUCK_MASS = 1.0  # REFERENCE.md section 5
+#: N; design. The original's pucks have no drag, but a Unity rigid body still rubs on the floor;
+#: a top-down model needs this Coulomb friction (mu = 0.5 at g = 9.81) or a pushed puck would
+#: slide forever. A puck let go at 3 u/s stops within 0.9 u.
+PUCK_FRICTION_FORCE = 0.5 * 9.81 * PUCK_MASS
+PUCK_FRICTION_TORQUE = 2 / 3 * PUCK_FRICTION_FORCE * PUCK_RADIUS  # uniform pressure on a disc
+PUCK_HEIGHT = 1.0  # design, for the cameras
+PLACEMENT_REWARD = 12.0  # group reward for placing every puck (REFERENCE.md section 5)
+TARGETS_PER_PUCK = 1.5  # REFERENCE.md section 5
+TARGET_RADIUS = 0.5  # design: footprint of a target point in the grids
+TARGET_MARGIN = 3.0  # design: targets lie this far inside the wall, so a puck can cover them
+SPAWN_GAP = 0.5  # design: free space between any two spawned discs and between them and walls
+SPAWN_POOL = 1024  # candidate points drawn per layout attempt
+SPAWN_ATTEMPTS = 200  # layouts tried before giving up
+RL_ROWS, RL_COLS = 32, 64  # the paper's Table 1 (32 x 64)
+GT_ROWS, GT_COLS = 64, 128  # REFERENCE.md section 6
+GRID_MARGIN = 1.024  # grids cover the arena plus 2.4 % so the walls show at the edges
+
+#: the six pieces of walls and floor, in the order of ``env.piece_colors``.
+PIECES = ("north_wall", "south_wall", "west_wall", "east_wall", "west_floor", "east_floor")
+#: design: the colours of the pieces without ``randomize_colors``, all different.
+PIECE_COLORS = np.array([[70, 110, 180], [200, 170, 60], [90, 160, 90], [160, 90, 160],
+                         [190, 190, 190], [150, 150, 150]], dtype=np.uint8)
+
+#: The authors' curriculum (REFERENCE.md section 5): pucks 1-2 up to 8-16, threshold 32 down
+#: to 4, as ``(min_pucks, max_pucks, distance_threshold)`` per stage; design in between.
+CURRICULUM = ((1, 2, 32.0), (2, 4, 16.0), (4, 8, 8.0), (8, 16, 4.0))
+
+
+def curriculum(stage: int) -> dict:
+    """The options of curriculum stage ``stage`` (0 .. 3): few pucks and a large threshold
+    first, the paper's hardest setting last.
+
+    Raises:
+        ValueError: for a stage outside ``0 .. len(CURRICULUM) - 1``.
+    """
+    if isinstance(stage, bool) or not isinstance(stage, (int, np.integer)) \
+            or not 0 <= stage < len(CURRICULUM):
+        raise ValueError(f"unknown curriculum stage {stage!r}; allowed: an integer in "
+                         f"[0, {len(CURRICULUM) - 1}]")
+    lo, hi, threshold = CURRICULUM[stage]
+    return {"min_pucks": lo, "max_pucks": hi, "distance_threshold": threshold}
+
+
+def stadium_signed_distance(points) -> np.ndarray:
+    """Signed distance from points ``(..., 2)`` to the stadium's inner boundary (the ideal
+    curve, not the wall polygon): negative inside, positive outside."""
+    p = np.asarray(points, dtype=np.float64)
+    dx = p[..., 0] - np.clip(p[..., 0], -HALF_STRAIGHT, HALF_STRAIGHT)
+    return np.hypot(dx, p[..., 1]) - CAP_RADIUS
+
+
+@dataclass(frozen=True)
+class Piece:
+    """One of the six wall and floor pieces, for renderers and cameras.
+
+    Attributes:
+        name: one of :data:`PIECES`.
+        kind: ``"wall"`` or ``"floor"``.
+        polygons: convex polygons ``(K, 2)`` in world coordinates, counter-clockwise.
+        height: how high the piece stands (0 for the floor).
+    """
+
+    name: str
+    kind: str
+    polygons: tuple
+    height: float
+
+
+def _box_corners(center, size, angle) -> np.ndarray:
+    w, h = size
+    c, s = math.cos(angle), math.sin(angle)
+    local = np.array([(-w / 2, -h / 2), (w / 2, -h / 2), (w / 2, h / 2), (-w / 2, h / 2)])
+    return np.asarray(center) + local @ np.array([[c, s], [-s, c]])
+
+
+def _stadium_layout():
+    """The wall boxes ``(center, (w, h), angle, piece)`` and the six pieces."""
+    t, R = WALL_THICKNESS, CAP_RADIUS
+    straight = 2 * HALF_STRAIGHT + 2 * t  # reaches a little into the caps, so the ring is closed
+    walls = [((0.0, R + t / 2), (straight, t), 0.0, 0), ((0.0, -R - t / 2), (straight, t), 0.0, 1)]
+    dphi = math.pi / CAP_SEGMENTS
+    # Each cap box's inner face is tangent to the circle, so the interior polygon contains the
+    # disc; its length makes neighbouring boxes meet at their outer faces (no gaps).
+    length = 2 * (R + t) * math.tan(dphi / 2)
+    vertices = {}  # per cap, the inner polygon's vertices from north to south or back
+    for piece, cx, start in ((2, -HALF_STRAIGHT, math.pi / 2), (3, HALF_STRAIGHT, -math.pi / 2)):
+        for k in range(CAP_SEGMENTS):
+            phi = start + (k + 0.5) * dphi
+            c = (cx + (R + t / 2) * math.cos(phi), (R + t / 2) * math.sin(phi))
+            walls.append((c, (t, length), phi, piece))
+        r_vertex = R / math.cos(dphi / 2)
+        vertices[piece] = [(cx + r_vertex * math.cos(start + k * dphi),
+                            r_vertex * math.sin(start + k * dphi))
+                           for k in range(CAP_SEGMENTS + 1)]
+    pieces = []
+    for i in range(4):
+        pieces.append(Piece(PIECES[i], "wall", tuple(_box_corners(c, wh, a)
+                                                      for c, wh, a, p in walls if p == i),
+                            WALL_HEIGHT))
+    west = [(0.0, R)] + vertices[2][1:-1] + [(0.0, -R)]  # north -> west -> south, CCW
+    east = [(0.0, -R)] + vertices[3][1:-1] + [(0.0, R)]  # south -> east -> north, CCW
+    for name, poly in (("west_floor", west), ("east_floor", east)):
+        pieces.append(Piece(name, "floor", (np.array(poly),), 0.0))
+    return walls, tuple(pieces)
+
+
+_WALLS, _PIECES = _stadium_layout()
+
+
+def _pucks_in_range(x):
+    return int_in(1, 16)(x)
+
+
+OPTIONS = {
+    "n_agents": Option(6, int_in(1, 8), "number of agents"),
+    "min_pucks": Option(2, _pucks_in_range, "fewest pucks in an episode"),
+    "max_pucks": Option(16, _pucks_in_range, "most pucks in an episode"),
+    "distance_threshold": Option(4.0, float_in(1.0, 32.0),
+                                 "a puck this close to a target point is placed"),
+    "max_steps": Option(1000, int_in(1, 100_000), "decisions before truncation"),
+    "randomize_colors": Option(False, is_bool,
+                               "draw new colours for the six wall and floor pieces every step"),
+}
+
+#: Named presets: smaller versions of the same task for the training chapters.
+PRESETS = {
+    # Two to four pucks and a threshold twice the paper's: a random policy sometimes places one,
+    # so learning starts, and 300 decisions are enough to cross the arena and back.
+    "small": {"min_pucks": 2, "max_pucks": 4, "distance_threshold": 8.0, "max_steps": 300},
+    **{f"stage{k}": curriculum(k) for k in range(len(CURRICULUM))},
+}
+
+
+class PlanarConstructionEnv(ArenaEnv):
+    __doc__ = __doc__
+    NAME = "planar_construction"
+    OPTIONS = OPTIONS
+    PRESETS = PRESETS
+    KINDS = ("wall", "target", "puck", "placed_puck", "agent")
+    RL_CHANNELS = (Channel("target", {"target": 1.0}),
+                   Channel("puck", {"puck": 1.0, "placed_puck": 0.5}),
+                   Channel("self"), Channel("allies"), Channel("wall", {"wall": 1.0}))
+    GT_CHANNELS = (Channel("puck", {"puck": 1.0, "placed_puck": 1.0}), Channel("agent"))
+    RL_GRID = (RL_ROWS, RL_COLS)
+    GT_GRID = (GT_ROWS, GT_COLS)
+    AGENT_SHAPE = "disc"
+    AGENT_SIZE = AGENT_RADIUS
+    AGENT_MASS = AGENT_MASS
+    AGENT_SPEED = AGENT_SPEED
+    AGENT_PUSH = AGENT_PUSH
+    #: the wall boxes ``(center, (w, h), angle, piece index)``; they never move.
+    walls = _WALLS
+    #: the six wall and floor pieces (:class:`Piece`), in the order of ``piece_colors``.
+    pieces = _PIECES
+
+    @classmethod
+    def _check_option_relations(cls, o):
+        if o["min_pucks"] > o["max_pucks"]:
+            raise ValueError(f"option min_pucks={o['min_pucks']!r} is larger than "
+                             f"max_pucks={o['max_pucks']!r}; allowed: min_pucks <= max_pucks")
+
+    def _configure(self):
+        o = self.options
+        self.n_agents = o["n_agents"]
+        self.max_steps = o["max_steps"]
+        self.distance_threshold = float(o["distance_threshold"])
+        # REFERENCE.md section 5: -1 / limit per physics step, SUBSTEPS physics steps a decision
+        self.time_penalty_per_step = -1.0 / self.max_steps
+        self.rl_cell_size = ARENA_WIDTH * GRID_MARGIN / RL_ROWS
+        self.gt_cell_size = ARENA_WIDTH * GRID_MARGIN / GT_ROWS
+        self.piece_colors = PIECE_COLORS.copy()
+        k = {name: i for i, name in enumerate(self.KINDS)}
+        self._k_puck, self._k_placed = k["puck"], k["placed_puck"]
+
+    # -- layout -----------------------------------------------------------------------------
+    def _build(self, rng):
+        world, o = self._world, self.options
+        for c, wh, angle, _piece in self.walls:
+            world.add_static_box(c, wh, angle)
+        self.n_pucks = int(rng.integers(o["min_pucks"], o["max_pucks"] + 1))
+        self.n_targets = int(math.floor(TARGETS_PER_PUCK * self.n_pucks + 0.5))
+        self.targets, pucks, agents = self._sample_layout(rng)
+        self._pucks = [
+            world.add_sliding_body("disc", PUCK_RADIUS, PUCK_MASS, p, 0.0,
+                                   friction_force=PUCK_FRICTION_FORCE,
+                                   friction_torque=PUCK_FRICTION_TORQUE, collision_type=CT_PUCK)
+            for p in pucks]
+        self.placed = np.zeros(self.n_pucks, dtype=bool)
+        self._puck_radius = np.full(self.n_pucks, PUCK_RADIUS)
+        for i, p in enumerate(agents):
+            body, control = world.add_agent("disc", AGENT_RADIUS, AGENT_MASS, AGENT_PUSH, p,
+                                            float(rng.uniform(-np.pi, np.pi)))
+            self._bodies[i], self._controls[i] = body, control
+        # Colours get their own generator, seeded from the episode's, so that the layouts of
+        # later episodes do not depend on how many steps drew colours.
+        self._color_rng = np.random.default_rng(int(rng.integers(2 ** 63)))
+        self._draw_colors()
+
+    def _sample_layout(self, rng):
+        """Targets, pucks and agents obeying the start rules (module docstring), drawn by
+        rejection: a layout whose pucks cannot all be placed far enough from the targets and
+        clear of each other is drawn again."""
+        threshold = self.distance_threshold
+        for _ in range(SPAWN_ATTEMPTS):
+            targets = self._interior_points(rng, self.n_targets, TARGET_MARGIN)
+            pool = self._interior_points(rng, SPAWN_POOL, PUCK_RADIUS + SPAWN_GAP)
+            d2 = ((pool[:, None, :] - targets[None]) ** 2).sum(-1).min(axis=1)
+            pucks = self._clear_subset(pool[d2 > threshold ** 2], PUCK_RADIUS, self.n_pucks, [])
+            if pucks is None:
+                continue
+            pool = self._interior_points(rng, SPAWN_POOL, AGENT_RADIUS + SPAWN_GAP)
+            agents = self._clear_subset(pool, AGENT_RADIUS, self.n_agents,
+                                        [(p, PUCK_RADIUS) for p in pucks])
+            if agents is not None:
+                return targets, pucks, agents
+        raise RuntimeError(f"could not lay out {self.n_pucks} pucks farther than "
+                           f"distance_threshold={threshold!r} from {self.n_targets} targets in "
+                           f"{SPAWN_ATTEMPTS} attempts; use fewer pucks or a smaller threshold")
+
+    @staticmethod
+    def _interior_points(rng, n, margin):
+        """``n`` points uniform in the stadium, at least ``margin`` inside its boundary."""
+        out, have = [], 0
+        while have < n:
+            p = rng.uniform((-ARENA_LENGTH / 2, -ARENA_WIDTH / 2),
+                            (ARENA_LENGTH / 2, ARENA_WIDTH / 2), size=(n + 16, 2))
+            p = p[stadium_signed_distance(p) <= -margin]
+            out.append(p)
+            have += len(p)
+        return np.concatenate(out)[:n]
+
+    @staticmethod
+    def _clear_subset(candidates, radius, n, placed):
+        """The first ``n`` candidates, in order, that keep ``SPAWN_GAP`` from each other and
+        from the ``placed`` discs ``(center, radius)``; ``None`` if there are not enough."""
+        centers = [np.asarray(c) for c, _ in placed]
+        radii = [r for _, r in placed]
+        chosen = []
+        for p in candidates:
+            if centers:
+                d2 = ((np.array(centers) - p) ** 2).sum(axis=1)
+                if (d2 < (np.array(radii) + radius + SPAWN_GAP) ** 2).any():
+                    continue
+            centers.append(p)
+            radii.append(radius)
+            chosen.append((float(p[0]), float(p[1])))
+            if len(chosen) == n:
+                return chosen
+        return None
+
+    def _draw_colors(self):
+        if self.options["randomize_colors"]:
+            self.piece_colors = self._color_rng.integers(0, 256, size=(len(PIECES), 3),
+                                                         dtype=np.uint8)
+        else:
+            self.piece_colors = PIECE_COLORS.copy()
+
+    def _pre_physics(self):
+        if self.options["randomize_colors"]:
+            self._draw_colors()
+
+    # -- footprints -------------------------------------------------------------------------
+    def _static_footprints(self):
+        # The targets never move within an episode, so the world grid draws them only once.
+        boxes = [("wall", c, wh, angle) for c, wh, angle, _ in self.walls]
+        discs = [("target", tuple(t), TARGET_RADIUS) for t in self.targets]
+        return Footprints.build(self.KINDS, boxes, discs)
+
+    def _dynamic_footprints(self, agent_poses):
+        agents = self._agent_parts(agent_poses)
+        cat = np.concatenate
+        kind = np.where(self.placed, self._k_placed, self._k_puck)
+        return Footprints(
+            self.KINDS,
+            disc_center=cat([self.puck_positions(), agents["disc_center"]]),
+            disc_radius=cat([self._puck_radius, agents["disc_radius"]]),
+            disc_kind=cat([kind, agents["disc_kind"]]),
+            disc_agent=cat([np.full(self.n_pucks, -1), agents["disc_agent"]]))
+
+    # -- rules ------------------------------------------------------------------------------
+    def _resolve_events(self):
+        events = []
+        waiting = np.flatnonzero(~self.placed)
+        if waiting.size:
+            d2 = ((self.puck_positions()[waiting, None, :] - self.targets[None]) ** 2).sum(-1)
+            newly = waiting[d2.min(axis=1) <= self.distance_threshold ** 2]
+            if newly.size:
+                self.placed = self.placed.copy()
+                self.placed[newly] = True
+                events = ["puck_placed"] * int(newly.size)
+        reward = PLACEMENT_REWARD / self.n_pucks * len(events)
+        return reward, events, [], bool(self.placed.all())
+
+    # -- for heuristics, cameras and renderers ----------------------------------------------
+    def puck_positions(self) -> np.ndarray:
+        """``(n_pucks, 2)`` centres of the pucks (placed ones included)."""
+        return np.array([body.position for body in self._pucks],
+                        dtype=np.float64).reshape(-1, 2)
+
+    def nearest_targets(self, points=None) -> np.ndarray:
+        """The nearest target point to each of ``points`` ``(n, 2)`` (default: the pucks)."""
+        points = self.puck_positions() if points is None else np.asarray(points, float)
+        d2 = ((points[:, None, :] - self.targets[None]) ** 2).sum(-1)
+        return self.targets[d2.argmin(axis=1)]
+
+    def agent_vectors(self) -> np.ndarray:
+        """The authors' extra 4-vector per agent (REFERENCE.md section 5), ``(n_agents, 4)``:
+        the agent's velocity / ``AGENT_SPEED`` along its frame's right and up (world: east,
+        north; ego: right, forward), the distance to the nearest target point / 32, and its bearing from "up" (north,
+        or the heading in ego frames), counter-clockwise, / 180 deg."""
+        poses = self.agent_poses()
+        vel = np.array([body.velocity for body in self._bodies], dtype=np.float64)
+        up = np.full(self.n_agents, np.pi / 2) if self.frame == "world" else poses[:, 2]
+        c, s = np.cos(up), np.sin(up)  # up = (c, s), right = (s, -c)
+        v = np.stack([vel[:, 0] * s - vel[:, 1] * c, vel[:, 0] * c + vel[:, 1] * s], axis=1)
+        d = self.nearest_targets(poses[:, :2]) - poses[:, :2]
+        bearing = (np.arctan2(d[:, 1], d[:, 0]) - up + np.pi) % (2 * np.pi) - np.pi
+        return np.column_stack([v / AGENT_SPEED, np.hypot(d[:, 0], d[:, 1]) / 32.0,
+                                np.degrees(bearing) / 180.0])
+
+    @property
+    def physics_steps(self) -> int:
+        """Physics steps so far in this episode."""
+        return self.num_steps * SUBSTEPS
+
+
+def planar_construction_heuristic(env: PlanarConstructionEnv) -> dict:
+    """A scripted team (privileged state): each agent takes an unplaced puck (greedy
+    assignment by distance, distinct pucks while there are enough), walks round to the point
+    behind the puck on the far side from the puck's nearest target, then pushes it there.
+
+    Returns:
+        ``{agent: action}`` for every live agent, in the env's frame.
+    """
+    poses = env.agent_poses()
+    pucks = env.puck_positions()
+    todo = np.flatnonzero(~env.placed)
+    actions = {a: env.action_toward(a, (0.0, 0.0)) for a in env.agents}
+    if todo.size == 0:
+        return actions
+    p = pucks[todo]
+    to_target = env.nearest_targets(p) - p
+    u = to_target / np.maximum(np.linalg.norm(to_target, axis=1, keepdims=True), 1e-9)
+    contact = AGENT_RADIUS + PUCK_RADIUS
+    behind = p - u * (contact + 0.3)
+    live = [env.agent_name_mapping[a] for a in env.agents]
+    # greedy assignment: the closest (agent, puck) pair first; a puck already near its target
+    # counts as closer, so nearly finished work is finished first
+    cost = np.linalg.norm(poses[live, None, :2] - behind[None], axis=2) \
+        + 0.5 * np.linalg.norm(to_target, axis=1)[None]
+    assignment = {}
+    free_agents, free_pucks = set(range(len(live))), set(range(len(todo)))
+    for flat in np.argsort(cost, axis=None):
+        ai, pj = divmod(int(flat), len(todo))
+        if ai in free_agents and pj in free_pucks:
+            assignment[ai] = pj
+            free_agents.discard(ai)
+            free_pucks.discard(pj)
+            if not free_agents or not free_pucks:
+                break
+    for ai, pj in assignment.items():
+        agent = env.possible_agents[live[ai]]
+        pos = poses[live[ai], :2]
+        rel = pos - p[pj]
+        along = float(rel @ u[pj])  # negative: behind the puck
+        side = rel - along * u[pj]
+        lateral = float(np.linalg.norm(side))
+        if along < -0.5 * contact and lateral < 0.6:
+            # lined up behind: push through the puck's centre towards the target
+            direction = (p[pj] - pos) / max(np.linalg.norm(p[pj] - pos), 1e-9) + u[pj]
+        elif along > -contact and lateral < contact + 0.5:
+            # beside or in front: step round the puck on the side the agent is already on
+            n = side / lateral if lateral > 1e-6 else np.array([-u[pj, 1], u[pj, 0]])
+            direction = p[pj] + n * (contact + 1.0) - u[pj] * contact - pos
+        else:
+            direction = behind[pj] - pos
+        actions[agent] = env.action_toward(agent, direction)
+    return actions
