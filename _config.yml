@@ -1,0 +1,88 @@
+# Jupyter Book 1 configuration for hevbook.
+# Build:  jupyter-book build --all -W -n --keep-going .
+# Every chapter is executed on every build; sizes come from $HEVBOOK_PROFILE (default: book).
+
+title: "hevbook: the Herd's Eye View, rebuilt"
+author: hevbook contributors
+copyright: "2026"
+logo: ""
+
+# Only the pages named in _toc.yml are part of the book.
+only_build_toc_files: true
+exclude_patterns:
+  - _build
+  - .venv
+  - "venv*"
+  - .git
+  - .ci
+  - .pytest_cache
+  - hevbook
+  - tests
+  - results
+  - runs
+  - "**.ipynb_checkpoints"
+  - README.md
+
+#######################################################################################
+# Execution: always run every notebook from scratch; any error stops the build.
+execute:
+  execute_notebooks: force
+  allow_errors: false
+  raise_on_error: true
+  show_tb: true
+  timeout: 600
+  # A cell writing to stderr (a Python warning, a traceback, a stray progress bar) becomes a
+  # Sphinx warning, so `-W` turns it into a failed build.
+  stderr_output: warn
+
+#######################################################################################
+parse:
+  myst_enable_extensions:
+    - colon_fence
+    - dollarmath
+    - amsmath
+    - deflist
+    - substitution
+
+#######################################################################################
+# Citations
+bibtex_bibfiles:
+  - book/references.bib
+
+#######################################################################################
+# HTML: a static book, no launch buttons, no repository buttons.
+html:
+  use_edit_page_button: false
+  use_repository_button: false
+  use_issues_button: false
+  use_multitoc_numbering: true
+  home_page_in_navbar: true
+  extra_footer: ""
+  comments:
+    hypothesis: false
+    utterances: false
+
+launch_buttons:
+  notebook_interface: classic
+  binderhub_url: ""
+  jupyterhub_url: ""
+  colab_url: ""
+  deepnote_url: ""
+  thebe: false
+
+repository:
+  url: ""
+  path_to_book: ""
+  branch: main
+
+latex:
+  latex_engine: xelatex
+
+#######################################################################################
+sphinx:
+  config:
+    numfig: true
+    # In-text citations read "[Nash et al., 2023]"; {cite:t} reads "Nash et al. [2023]".
+    bibtex_reference_style: author_year
+    # Cross-references must resolve: with `-n` every unresolved reference is a warning.
+    nitpicky: true
