@@ -66,7 +66,7 @@ def test_random_soak_keeps_bodies_inside_and_observations_finite(name):
         for o in obs.values():
             assert np.isfinite(o).all() and o.min() >= 0.0 and o.max() <= 1.0
         if t % 50 == 0:
-            for body in env._world.space.bodies:
+            for body in (b for b in env._world.space.bodies if b.shapes):  # not control bodies
                 assert np.abs(np.array(body.position)).max() < bound, (name, t, body.position)
         assert all(np.isfinite(r) for r in rewards.values())
 

@@ -32,9 +32,11 @@ TURN_RATE = math.radians(200.0)
 STRAFE_FACTOR = 0.75
 
 EGO_ACTIONS = ("noop", "forward", "back", "turn_left", "turn_right", "strafe_left", "strafe_right")
-#: world-frame branches: index -> unit step along (north, east).
-_NS = (0.0, 1.0, -1.0)
-_EW = (0.0, 1.0, -1.0)
+#: world-frame branches: [ns][ew] -> compass heading in radians (None: stand still);
+#: ns is none / north / south, ew is none / east / west.
+_COMPASS = tuple(tuple(None if (ns, ew) == (0, 0) else
+                       math.atan2((0.0, 1.0, -1.0)[ns], (0.0, 1.0, -1.0)[ew])
+                       for ew in range(3)) for ns in range(3))
 
 
 @dataclass(frozen=True)
@@ -283,9 +285,9 @@ class ArenaEnv(ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"missing actions for live agents {missing}")
-        space = self._action_spaces[self.possible_agents[0]]
         for agent, action in actions.items():
             if not self._valid_action(action):
+                space = self._action_spaces[self.possible_agents[0]]
                 allowed = ("two integers [ns, ew] each in {0, 1, 2} (MultiDiscrete([3, 3]))"
                            if self.frame == "world" else "an integer in 0..6 (Discrete(7))")
                 raise ValueError(f"action {action!r} for {agent} is outside the action space "
@@ -293,30 +295,27 @@ class ArenaEnv(ParallelEnv):
 
     def _valid_action(self, action) -> bool:
         if self.frame == "world":
-            a = np.asarray(action)
-            return (a.shape == (2,) and np.issubdtype(a.dtype, np.integer)
-                    and bool(((a >= 0) & (a <= 2)).all()))
-        if isinstance(action, (bool, np.bool_)):
+            if type(action) is np.ndarray:
+                return (action.shape == (2,) and action.dtype.kind in "iu"
+                        and 0 <= action[0] <= 2 and 0 <= action[1] <= 2)
+            if isinstance(action, (list, tuple)) and len(action) == 2:
+                return all(type(x) is int and 0 <= x <= 2 for x in action)
             return False
+        if type(action) is int:
+            return 0 <= action < len(EGO_ACTIONS)
         if isinstance(action, np.ndarray):
-            if action.shape != () or not np.issubdtype(action.dtype, np.integer):
-                return False
-            action = int(action)
-        return isinstance(action, (int, np.integer)) and 0 <= action < len(EGO_ACTIONS)
+            return action.shape == () and action.dtype.kind in "iu" and 0 <= action < 7
+        return isinstance(action, np.integer) and 0 <= action < len(EGO_ACTIONS)
 
     def _apply_action(self, i: int, action) -> None:
         """Set the agent's commanded velocity and heading change for the next decision."""
         body, control = self._bodies[i], self._controls[i]
-        control.position = body.position  # only its velocity matters; keep it with the agent
         speed = self.AGENT_SPEED
         if self.frame == "world":
-            ns, ew = int(action[0]), int(action[1])
-            dx, dy = _EW[ew], _NS[ns]
-            body.angular_velocity = 0.0
-            if dx == 0.0 and dy == 0.0:
+            heading = _COMPASS[int(action[0])][int(action[1])]
+            if heading is None:
                 control.velocity = (0.0, 0.0)
                 return
-            heading = math.atan2(dy, dx)
             body.angle = heading
             control.velocity = (speed * math.cos(heading), speed * math.sin(heading))
             return
@@ -349,10 +348,10 @@ class ArenaEnv(ParallelEnv):
             return self._last_poses
         poses = self._last_poses.copy() if self._poses_world is self._world else \
             np.zeros((self.n_agents, 3))
-        for i in np.flatnonzero(self._alive):
-            body = self._bodies[i]
-            x, y = body.position
-            poses[i] = (x, y, body.angle)
+        live = np.flatnonzero(self._alive)
+        if live.size:
+            ids = np.array([self._bodies[i].id for i in live], dtype=np.int64)
+            poses[live] = self._world.body_poses(ids)
         self._last_poses, self._poses_step, self._poses_world = poses, self.num_steps, self._world
         return poses
 

@@ -194,13 +194,13 @@ class PushBlockEnv(ArenaEnv):
         agents = self._agent_parts(agent_poses)
         if not self.blocks:
             return Footprints(self.KINDS, **agents)
-        blocks = [(*body.position, body.angle) for body, _ in self.blocks.values()]
-        blocks = np.array(blocks)
-        if self._block_arrays is None:  # sizes change only when a block scores
+        if self._block_arrays is None:  # the blocks change only when one scores
             sizes = np.array([size for _, size in self.blocks.values()], dtype=np.float64)
             self._block_arrays = (np.repeat(sizes[:, None] / 2, 2, axis=1),
-                                  np.array([self.KINDS.index(f"block{int(k)}") for k in sizes]))
-        half, kind = self._block_arrays
+                                  np.array([self.KINDS.index(f"block{int(k)}") for k in sizes]),
+                                  np.array([b.id for b, _ in self.blocks.values()], np.int64))
+        half, kind, ids = self._block_arrays
+        blocks = self._world.body_poses(ids)
         cat = np.concatenate
         return Footprints(
             self.KINDS, box_center=cat([blocks[:, :2], agents["box_center"]]),

@@ -114,44 +114,66 @@ class Footprints:
             "disc_center", "disc_radius", "disc_kind", "disc_agent")))
 
 
-def _row_intervals_boxes(u, v, cos_a, sin_a, h1, h2, n_rows):
-    """Per row, the open interval of ``dx = c + 0.5 - u`` for which cell (row, c) meets the box.
+_ROWS = {}
 
-    Inputs are (P, N) (or broadcast to it) in cell units; returns ``lo, hi`` of shape
-    (P, N, n_rows); an empty interval has ``hi <= lo``.
 
-    The separating-axis test of the unit cell against the box has four axes: the cell's own
-    (the box's bounding box, ``|dx| < ex``, ``|dv| < ey``) and the box's two, where
-    ``|k dx + m dv| < t`` is the interval ``dx in (-m/k dv - t/|k|, -m/k dv + t/|k|)``.
+def _rows(n_rows: int) -> np.ndarray:
+    """Row centres ``r + 0.5`` (cached)."""
+    if n_rows not in _ROWS:
+        _ROWS[n_rows] = np.arange(n_rows) + 0.5
+    return _ROWS[n_rows]
+
+
+def _box_columns(u, v, cos_a, sin_a, h1, h2, n_rows):
+    """Per row, the open interval of column coordinates ``x`` whose cells meet the box.
+
+    Inputs are (P, N) (or broadcast to it) in cell units: the box's centre ``(u, v)`` (``u``
+    along columns, ``v`` along rows), its first axis ``(cos a, sin a)`` and its half extents
+    ``h1, h2``. Returns ``lo, hi`` of shape (P, N, n_rows): cell ``(r, c)`` meets the box iff
+    ``lo < c + 0.5 < hi``; an empty interval has ``hi <= lo``.
+
+    The separating-axis test of a unit cell against the box has four axes: the cell's own (the
+    box's bounding box, ``|dx| < ex`` and ``|dv| < ey``) and the box's two, where
+    ``|k dx + m dv| < t`` is the interval ``dx in (-(m/k) dv - t/|k|, -(m/k) dv + t/|k|)``.
     """
     ac, as_ = np.abs(cos_a), np.abs(sin_a)
-    ex = (h1 * ac + h2 * as_ + 0.5)[..., None]  # bounding-box half extents, widened by the cell
-    ey = h1 * as_ + h2 * ac + 0.5
     widen = 0.5 * (ac + as_)
     # A zero coefficient (an axis-aligned box) becomes a tiny one: the interval is then either
     # astronomically wide or empty, which is the right answer in both cases.
-    k1 = np.where(ac < 1e-12, 1e-12, ac)
-    k2 = np.where(as_ < 1e-12, 1e-12, as_)
-    s1 = (np.sign(cos_a) * sin_a / k1)[..., None]  # m1/k1 for axis e1 = (cos a, sin a)
-    s2 = (-np.sign(sin_a) * cos_a / k2)[..., None]  # m2/k2 for axis e2 = (-sin a, cos a)
-    w1 = ((h1 + widen) / k1)[..., None]
-    w2 = ((h2 + widen) / k2)[..., None]
-    dv = (np.arange(n_rows) + 0.5) - v[..., None]  # (P, N, R)
-    c1 = dv * s1
-    c2 = dv * s2
-    lo = np.maximum(np.maximum(-w1 - c1, -w2 - c2), -ex)
-    hi = np.minimum(np.minimum(w1 - c1, w2 - c2), ex)
+    k1 = np.maximum(ac, 1e-12)
+    k2 = np.maximum(as_, 1e-12)
+    # Three constraints stacked: axis e1 = (cos a, sin a), axis e2 = (-sin a, cos a), and the
+    # box's bounding box along the columns. Per constraint, the slope of the interval's centre
+    # in dv and its half width (written into one buffer: fewer numpy calls than stacking).
+    buf = np.empty((2, 3, *u.shape))
+    slope, width = buf[0], buf[1]
+    np.multiply(np.sign(cos_a), sin_a, out=slope[0])
+    slope[0] /= k1
+    np.multiply(np.sign(sin_a), cos_a, out=slope[1])
+    slope[1] /= -k2
+    slope[2] = 0.0
+    np.add(h1, widen, out=width[0])
+    width[0] /= k1
+    np.add(h2, widen, out=width[1])
+    width[1] /= k2
+    ey = h1 * as_ + h2 * ac + 0.5
+    np.add(h1 * ac + h2 * as_, 0.5, out=width[2])
+    dv = _rows(n_rows) - v[..., None]  # (P, N, R)
+    centre = u[..., None] - dv * slope[..., None]  # (3, P, N, R), in column coordinates
+    lo = (centre - width[..., None]).max(axis=0)
+    hi = (centre + width[..., None]).min(axis=0)
     hi[np.abs(dv) >= ey[..., None]] = -np.inf
     return lo, hi
 
 
-def _row_intervals_discs(v, radius, n_rows):
-    """Per row, the open interval of ``c + 0.5 - u`` for which cell (row, c) meets the disc."""
-    dv = (np.arange(n_rows) + 0.5) - v[..., None]
+def _disc_columns(u, v, radius, n_rows):
+    """Per row, the open interval of column coordinates ``x`` whose cells meet the disc: the
+    cell's clamped distance to the centre is below the radius."""
+    dv = _rows(n_rows) - v[..., None]
     dy = np.maximum(np.abs(dv) - 0.5, 0.0)
-    r2 = (radius ** 2)[:, None] - dy ** 2
+    r2 = (radius ** 2)[:, None] - dy * dy
     half = np.where(r2 > 0, 0.5 + np.sqrt(np.maximum(r2, 0.0)), -np.inf)
-    return -half, half
+    return u[..., None] - half, u[..., None] + half
 
 
 def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int], cell_size: float,
@@ -176,6 +198,7 @@ def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int],
     out = np.zeros((poses.shape[0], n_layers, H, W), dtype=np.float32)
     ox, oy, th = poses[:, 0:1], poses[:, 1:2], poses[:, 2:3]
     up_x, up_y = np.cos(th) / cell_size, np.sin(th) / cell_size  # (P, 1), per cell
+    flat_out = out.reshape(-1)
     for centers, layer, value, is_box in (
             (footprints.box_center, box_layer, box_value, True),
             (footprints.disc_center, disc_layer, disc_value, False)):
@@ -191,28 +214,28 @@ def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int],
         dx = centers[:, 0] - ox  # (P, N)
         dy = centers[:, 1] - oy
         # right = (up_y, -up_x); u grows to the right (columns), v downwards (rows).
-        u = (dx * up_y - dy * up_x) + W / 2
+        u = (dx * up_y - dy * up_x) + (W / 2 - 0.5)  # minus 0.5: compare with c, not c + 0.5
         v = H / 2 - (dx * up_x + dy * up_y)
         if is_box:
             half = footprints.box_half[keep] / cell_size
             a = th - (footprints.box_angle[keep] + np.pi / 2)
-            lo, hi = _row_intervals_boxes(u, v, np.cos(a), np.sin(a), half[:, 0], half[:, 1], H)
+            lo, hi = _box_columns(u, v, np.cos(a), np.sin(a), half[:, 0], half[:, 1], H)
         else:
-            lo, hi = _row_intervals_discs(v, footprints.disc_radius[keep] / cell_size, H)
-        # open interval of c + 0.5 - u  ->  integer columns c
-        base = u[..., None] - 0.5
+            lo, hi = _disc_columns(u, v, footprints.disc_radius[keep] / cell_size, H)
+        # open interval (lo, hi) of c  ->  integer columns c_lo..c_hi inside the grid
         with np.errstate(invalid="ignore"):
-            c_lo = np.maximum(np.floor(base + lo) + 1, 0)
-            c_hi = np.minimum(np.ceil(base + hi) - 1, W - 1)
-            p_idx, n_idx, r_idx = np.nonzero(c_hi >= c_lo)  # False where an end is nan
+            c_lo = np.floor(np.clip(lo, -1.0, W)) + 1
+            c_hi = np.ceil(np.clip(hi, -1.0, W)) - 1
+            hit = c_hi >= c_lo  # False where an end is nan (a box that only touches a row)
+        p_idx, n_idx, r_idx = np.nonzero(hit)
         if p_idx.size == 0:
             continue
-        start = c_lo[p_idx, n_idx, r_idx].astype(np.int64)
-        count = c_hi[p_idx, n_idx, r_idx].astype(np.int64) - start + 1
+        start = c_lo[hit].astype(np.int64)
+        count = c_hi[hit].astype(np.int64) - start + 1
         row_base = ((p_idx * n_layers + layer[n_idx]) * H + r_idx) * W + start
         ends = np.cumsum(count)
         flat = np.arange(ends[-1]) + np.repeat(row_base - (ends - count), count)
-        out.reshape(-1)[flat] = np.repeat(value[n_idx].astype(np.float32), count)
+        flat_out[flat] = np.repeat(value[n_idx].astype(np.float32), count)
     return out
 
 
@@ -365,23 +388,27 @@ class GridSensor:
             grids = self._draw(footprints, self.poses(agent_poses[observers]), n_layers)
         for ci, layer in self._extra_layers:
             np.maximum(grids[:, ci], grids[:, layer], out=grids[:, ci])
-        if self.frame == "world" and n_obs > 1:
-            grids = np.repeat(grids, n_obs, axis=0)
         if not self._agent_channels:
-            return grids
-        instances = grids[:, first_agent:]  # (n_obs, n_agents, H, W)
-        obs = grids[:, :C]
-        rows = np.arange(n_obs)
+            return np.repeat(grids[:, :C], n_obs, axis=0) if self.frame == "world" else \
+                np.ascontiguousarray(grids[:, :C])
+        if self.frame == "world":  # one drawing serves every observer
+            obs = np.repeat(grids[:, :C], n_obs, axis=0)
+            instances = grids[0, first_agent:]  # (n_agents, H, W)
+            mine = instances[observers]
+            everyone = instances.sum(axis=0)
+        else:
+            obs = grids[:, :C]
+            instances = grids[:, first_agent:]  # (n_obs, n_agents, H, W)
+            mine = instances[np.arange(n_obs), observers]
+            everyone = instances.sum(axis=1)
+        # agent layers hold 0 or 1, so "any other agent" is min(everyone - mine, 1)
         if "self" in self._agent_channels:
-            obs[:, self._agent_channels["self"]] = instances[rows, observers]
+            obs[:, self._agent_channels["self"]] = mine
         if "allies" in self._agent_channels:
-            mine = instances[rows, observers].copy()
-            instances[rows, observers] = 0.0
-            obs[:, self._agent_channels["allies"]] = instances.max(axis=1)
-            instances[rows, observers] = mine
+            obs[:, self._agent_channels["allies"]] = np.minimum(everyone - mine, 1.0)
         if "agent" in self._agent_channels:
-            obs[:, self._agent_channels["agent"]] = instances.max(axis=1)
-        return np.ascontiguousarray(obs)
+            obs[:, self._agent_channels["agent"]] = np.minimum(everyone, 1.0)
+        return obs if self.frame == "world" else np.ascontiguousarray(obs)
 
     def _draw(self, fp: Footprints, poses: np.ndarray, n_layers: int):
         """Rasterise footprints into the value layers plus one layer per agent index."""

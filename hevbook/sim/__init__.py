@@ -1,0 +1,1 @@
+"""The pymunk world shared by the environments."""

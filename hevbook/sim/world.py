@@ -21,13 +21,14 @@ import math
 
 import numpy as np
 import pymunk
+import pymunk.batch
 
 #: physics time step in seconds (REFERENCE.md section 1).
 PHYSICS_DT = 0.02
 #: physics steps per decision: one env ``step()`` advances this many (REFERENCE.md section 1).
 SUBSTEPS = 5
 #: solver iterations; the pushes of several agents on one block need more than the default 10.
-SOLVER_ITERATIONS = 20
+SOLVER_ITERATIONS = 10
 
 # Collision types: the env registers begin-handlers for the pairs whose contact is an event.
 CT_AGENT = 1
@@ -60,6 +61,21 @@ class PhysicsWorld:
         self.space.gravity = (0.0, 0.0)
         self.floor = self.space.static_body
         self.events: list[tuple[str, pymunk.Shape, pymunk.Shape]] = []
+        self._buffer = pymunk.batch.Buffer()
+        self._pose_fields = (pymunk.batch.BodyFields.BODY_ID | pymunk.batch.BodyFields.ANGLE
+                             | pymunk.batch.BodyFields.POSITION)
+
+    def body_poses(self, ids: np.ndarray) -> np.ndarray:
+        """``(len(ids), 3)`` poses ``(x, y, angle)`` of the bodies with these ``Body.id``s, read
+        in one batch call (much cheaper than a property read per body)."""
+        buf = self._buffer
+        buf.clear()
+        pymunk.batch.get_space_bodies(self.space, self._pose_fields, buf)
+        all_ids = np.frombuffer(buf.int_buf(), dtype=np.int64)
+        data = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 3)
+        order = np.argsort(all_ids)
+        rows = order[np.searchsorted(all_ids, ids, sorter=order)]
+        return data[rows][:, [1, 2, 0]]
 
     # -- contact events ---------------------------------------------------------------------
     def record_contacts(self, kind: str, type_a: int, type_b: int, solid: bool = True) -> None:

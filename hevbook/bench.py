@@ -1,0 +1,114 @@
+"""Benchmarks: ``hevbook bench NAME`` (a measurement, never a timed test).
+
+Machines differ and are noisy, so every figure is printed beside a peer measured in the same run
+and the target is the ratio. ``envs`` steps every env in every frame with random actions (the
+observations of all live agents included, one process, one thread) beside the PettingZoo peer
+mpe2 ``simple_spread`` (3 agents, Parallel API) when mpe2 is installed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from datetime import datetime, timezone
+
+import numpy as np
+
+#: targets of ``bench envs``: minimum ratio to mpe2's rate (aim in the comment).
+ENV_TARGETS = {"push_block": 1.5, "dungeon_escape": 1.5, "planar_construction": 0.5}
+
+
+def _steps_per_second(make, steps: int, repeats: int, seed: int = 0) -> float:
+    """Best-of-``repeats`` env steps per second of random actions, resets included."""
+    best = 0.0
+    for rep in range(repeats):
+        env = make()
+        obs, _ = env.reset(seed=seed + rep)
+        rng = np.random.default_rng(seed + rep)
+        spaces = {a: env.action_space(a) for a in env.possible_agents}
+        space = spaces[env.possible_agents[0]]
+        if hasattr(space, "nvec"):
+            pool = [rng.integers(0, space.nvec) for _ in range(256)]
+        else:
+            pool = [int(x) for x in rng.integers(0, space.n, size=256)]
+        start = time.perf_counter()
+        for t in range(steps):
+            if not env.agents:
+                env.reset(seed=seed + rep + t + 1)
+            env.step({a: pool[(t * 7 + i) % 256] for i, a in enumerate(env.agents)})
+        best = max(best, steps / (time.perf_counter() - start))
+        env.close()
+    return best
+
+
+def machine_info() -> dict:
+    """The machine a benchmark ran on: CPU model, cores, threads, versions, date."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import pymunk
+
+    import hevbook
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "numpy": np.__version__, "pymunk": pymunk.version, "hevbook": hevbook.__version__,
+            "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+
+
+def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=True) -> dict:
+    """Env steps per second for each env and frame, with mpe2's ``simple_spread`` beside them.
+
+    Returns:
+        ``{"machine": ..., "peer": {"name", "steps_per_s"} or None, "rows": [{"env", "frame",
+        "agents", "steps_per_s", "ratio", "target"}]}``.
+    """
+    import hevbook
+
+    envs = list(envs or hevbook.ENV_NAMES)
+    frames = list(frames or hevbook.FRAMES)
+    for name in envs:
+        if name not in hevbook.ENV_NAMES:
+            raise ValueError(f"unknown env {name!r}; allowed: {list(hevbook.ENV_NAMES)}")
+    for frame in frames:
+        if frame not in hevbook.FRAMES:
+            raise ValueError(f"unknown frame {frame!r}; allowed: {list(hevbook.FRAMES)}")
+    try:
+        from mpe2 import simple_spread_v3
+    except ImportError:
+        peer = None
+    else:
+        rate = _steps_per_second(
+            lambda: simple_spread_v3.parallel_env(N=3, max_cycles=25), steps, repeats)
+        peer = {"name": "mpe2 simple_spread_v3 (N=3)", "steps_per_s": rate}
+        if progress:
+            print(f"{'mpe2 simple_spread':<22} {'':<12} {rate:>10.0f} steps/s", flush=True)
+    rows = []
+    for name in envs:
+        for frame in frames:
+            rate = _steps_per_second(lambda: hevbook.make_env(name, frame=frame), steps, repeats)
+            n_agents = hevbook.make_env(name).n_agents
+            row = {"env": name, "frame": frame, "agents": n_agents, "steps_per_s": rate,
+                   "ratio": rate / peer["steps_per_s"] if peer else None,
+                   "target": ENV_TARGETS.get(name)}
+            rows.append(row)
+            if progress:
+                ratio = f"{row['ratio']:.2f}x mpe2 (target {row['target']}x)" if peer else ""
+                print(f"{name:<22} {frame:<12} {rate:>10.0f} steps/s  {ratio}", flush=True)
+    return {"benchmark": "envs", "steps": steps, "repeats": repeats, "machine": machine_info(),
+            "peer": peer, "rows": rows}
+
+
+def write_json(result: dict, path: str) -> None:
+    """Write a benchmark result atomically (temp file, then rename)."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(result, f, indent=2)
+        f.write("\n")
+    os.replace(tmp, path)

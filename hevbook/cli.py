@@ -1,0 +1,95 @@
+"""The ``hevbook`` command: ``hevbook VERB --option value``; ``hevbook VERB --help`` for each."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _cmd_envs(args) -> int:
+    import hevbook
+
+    for name in hevbook.ENV_NAMES:
+        env = hevbook.make_env(name)
+        obs = env.observation_space(env.possible_agents[0]).shape
+        print(f"{name}: {env.n_agents} agents, observation {obs} "
+              f"({', '.join(env.sensor.channel_names)}), state {env.state_space.shape}, "
+              f"ground truth {(len(env.GT_CHANNELS), *env.GT_GRID)} "
+              f"({', '.join(c.name for c in env.GT_CHANNELS)})")
+        for frame in hevbook.FRAMES:
+            space = hevbook.make_env(name, frame=frame).action_space(env.possible_agents[0])
+            print(f"    frame {frame:<12} action space {space}")
+        print(f"    options: " + ", ".join(f"{k}={o.default!r}" for k, o in env.OPTIONS.items()))
+        print(f"    presets: " + (", ".join(f"{k} {v}" for k, v in env.PRESETS.items()) or "none"))
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    from . import bench
+    from .profiles import get_profile
+
+    if args.what != "envs":
+        print(f"hevbook bench: unknown benchmark {args.what!r}; allowed: ['envs']",
+              file=sys.stderr)
+        return 2
+    steps = args.steps if args.steps is not None else get_profile().bench_steps
+    if steps < 1:
+        print(f"hevbook bench: --steps must be positive, got {steps}", file=sys.stderr)
+        return 2
+    result = bench.bench_envs(steps=steps, repeats=args.repeats, envs=args.env,
+                              frames=args.frame)
+    if args.json:
+        bench.write_json(result, args.json)
+    rows = result["rows"]
+    peer = result["peer"]
+    worst = min(rows, key=lambda r: r["steps_per_s"])
+    where = f"; results in {args.json}" if args.json else ""
+    peer_s = f", mpe2 {peer['steps_per_s']:.0f} steps/s" if peer else " (mpe2 not installed)"
+    print(f"bench envs: {len(rows)} runs, slowest {worst['env']}/{worst['frame']} "
+          f"{worst['steps_per_s']:.0f} steps/s{peer_s}{where}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    import hevbook
+
+    parser = argparse.ArgumentParser(
+        prog="hevbook", description="The Herd's Eye View, rebuilt: environments, sensors, "
+        "perception and multi-agent training.")
+    parser.add_argument("--version", action="version", version=f"hevbook {hevbook.__version__}")
+    sub = parser.add_subparsers(dest="verb", metavar="VERB")
+    p = sub.add_parser("envs", help="list the environments, frames, spaces, options, presets",
+                       description="List every environment with its spaces, options and presets."
+                       "  Example: hevbook envs")
+    p.set_defaults(func=_cmd_envs)
+    p = sub.add_parser("bench", help="run a benchmark (envs)",
+                       description="Measure throughput beside a peer in the same run.  Example: "
+                       "hevbook bench envs --steps 2000 --json bench-envs.json")
+    p.add_argument("what", help="which benchmark: envs")
+    p.add_argument("--steps", type=int, default=None,
+                   help="env steps per measurement (default: the profile's bench_steps)")
+    p.add_argument("--repeats", type=int, default=3, help="measurements per row; best is kept")
+    p.add_argument("--env", action="append", choices=list(hevbook.ENV_NAMES),
+                   help="only this env (repeatable)")
+    p.add_argument("--frame", action="append", choices=list(hevbook.FRAMES),
+                   help="only this frame (repeatable)")
+    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.verb is None:
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as err:  # a user's mistake: one line, no traceback
+        print(f"hevbook {args.verb}: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
