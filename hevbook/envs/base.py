@@ -249,6 +249,7 @@ class ArenaEnv(ParallelEnv):
         self._pre_physics()
         self._world.step()
         self.num_steps += 1
+        self.agent_poses()  # read the poses before any agent is removed from the world
         # 3. turn contacts and rules into events, rewards, removals and the end of the episode
         live_before = list(self.agents)
         group_reward, events, removed, terminated = self._resolve_events()

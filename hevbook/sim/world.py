@@ -198,8 +198,12 @@ class PhysicsWorld:
         return body
 
     def remove_body(self, body: pymunk.Body) -> None:
-        """Remove a body with its shapes and every constraint that holds it."""
-        items = list(body.shapes) + list(body.constraints)
+        """Remove a body with its shapes and every constraint of the space that holds it.
+
+        (pymunk keeps listing a constraint on a body after it left the space with the other
+        body, so only constraints still in the space are removed.)"""
+        in_space = set(self.space.constraints)
+        items = list(body.shapes) + [c for c in body.constraints if c in in_space]
         self.space.remove(*items, body)
 
     def step(self, substeps: int = SUBSTEPS, dt: float = PHYSICS_DT) -> None:
