@@ -423,7 +423,7 @@ def _steer(position, target, obstacles, clearance=0.7):
     return np.array([math.cos(heading), math.sin(heading)])
 
 
-def dungeon_escape_heuristic(env: DungeonEscapeEnv) -> dict:
+def dungeon_escape_heuristic(env: DungeonEscapeEnv, observations=None) -> dict:
     """Scripted team play from the env's privileged state (positions of dragon, key, door).
 
     While the dragon lives, the agent that can reach its path soonest stands in its way and the
