@@ -73,8 +73,8 @@ class Footprints:
     """What lies on the floor at one instant, as arrays (world coordinates, radians).
 
     Boxes: ``box_center (N, 2)``, ``box_half (N, 2)`` half extents along the box's own axes,
-    ``box_angle (N,)``, ``box_kind (N,)`` indices into ``kinds``, ``box_agent (N,)`` agent index
-    or -1. Discs: ``disc_center (M, 2)``, ``disc_radius (M,)``, ``disc_kind (M,)``,
+    ``box_angle (N,)``, ``box_kind (N,)`` indices into ``kinds``, ``box_agent (N,)`` the agent's
+    index for footprints of kind ``"agent"`` and -1 for every other kind. Discs: ``disc_center (M, 2)``, ``disc_radius (M,)``, ``disc_kind (M,)``,
     ``disc_agent (M,)``.
     """
 
@@ -177,8 +177,8 @@ def _disc_columns(u, v, radius, n_rows):
 
 
 def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int], cell_size: float,
-              box_layer: np.ndarray, box_value: np.ndarray, disc_layer: np.ndarray,
-              disc_value: np.ndarray, n_layers: int) -> np.ndarray:
+              box_layer: np.ndarray, disc_layer: np.ndarray, n_layers: int,
+              layer_value: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
     """Draw footprints into grids at the given poses.
 
     Args:
@@ -187,28 +187,30 @@ def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int],
         shape: ``(H, W)`` cells.
         cell_size: side of a cell in world units.
         box_layer, disc_layer: the output layer of each footprint, -1 to skip it.
-        box_value, disc_value: the value written for each footprint; footprints that share a
-            layer must share a value (the order of overlapping writes is not defined).
         n_layers: number of output layers.
+        layer_value: the value of a covered cell in each layer (default 1); one value per layer,
+            so the order of overlapping writes never matters.
+        out: draw into this ``(P, n_layers, H, W)`` float32 array (for example a copy of an
+            earlier drawing) instead of a new zero one.
 
     Returns:
         ``(P, n_layers, H, W)`` float32 grids.
     """
     H, W = shape
-    out = np.zeros((poses.shape[0], n_layers, H, W), dtype=np.float32)
+    if out is None:
+        out = np.zeros((poses.shape[0], n_layers, H, W), dtype=np.float32)
     ox, oy, th = poses[:, 0:1], poses[:, 1:2], poses[:, 2:3]
     up_x, up_y = np.cos(th) / cell_size, np.sin(th) / cell_size  # (P, 1), per cell
     flat_out = out.reshape(-1)
-    for centers, layer, value, is_box in (
-            (footprints.box_center, box_layer, box_value, True),
-            (footprints.disc_center, disc_layer, disc_value, False)):
+    for centers, layer, is_box in ((footprints.box_center, box_layer, True),
+                                   (footprints.disc_center, disc_layer, False)):
         if layer.size == 0:
             continue
         if layer.min() < 0:
             keep = layer >= 0
             if not keep.any():
                 continue
-            centers, layer, value = centers[keep], layer[keep], value[keep]
+            centers, layer = centers[keep], layer[keep]
         else:
             keep = slice(None)
         dx = centers[:, 0] - ox  # (P, N)
@@ -235,7 +237,10 @@ def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int],
         row_base = ((p_idx * n_layers + layer[n_idx]) * H + r_idx) * W + start
         ends = np.cumsum(count)
         flat = np.arange(ends[-1]) + np.repeat(row_base - (ends - count), count)
-        flat_out[flat] = np.repeat(value[n_idx].astype(np.float32), count)
+        if layer_value is None:
+            flat_out[flat] = 1.0
+        else:
+            flat_out[flat] = np.repeat(layer_value[layer[n_idx]], count)
     return out
 
 
@@ -313,6 +318,15 @@ class GridSensor:
         self._n_value_layers = n_layers
         self._agent_channels = {c.name: i for i, c in enumerate(self.channels)
                                 if c.name in AGENT_CHANNELS}
+        # Agent footprints are drawn into one layer per agent index, after the value layers.
+        if self._agent_channels and "agent" in self.kinds:
+            self._kind_layer[self.kinds.index("agent")] = n_layers
+        layer_value = np.ones(n_layers + 64, dtype=np.float32)  # and up to 64 agent layers
+        for k, layer in enumerate(self._kind_layer):
+            if 0 <= layer < n_layers:
+                layer_value[layer] = self._kind_value[k]
+        self._layer_value = layer_value
+        self._scaled = bool((layer_value != 1.0).any())
 
     @property
     def n_channels(self) -> int:
@@ -376,12 +390,15 @@ class GridSensor:
         first_agent = self._n_value_layers
         n_layers = first_agent + (n_agents if self._agent_channels else 0)
         if self.frame == "world":
-            grids = self._draw(footprints, self.poses(agent_poses[:1]), n_layers)
+            pose = self.poses(agent_poses[:1])
+            base = None
             if static is not None:
-                if getattr(self, "_static_src", None) is not static:
+                if getattr(self, "_static_src", None) is not static or \
+                        self._static_grid.shape[1] != n_layers:
                     self._static_src = static
-                    self._static_grid = self._draw(static, self.poses(agent_poses[:1]), n_layers)
-                np.maximum(grids, self._static_grid, out=grids)
+                    self._static_grid = self._draw(static, pose, n_layers)
+                base = self._static_grid.copy()
+            grids = self._draw(footprints, pose, n_layers, out=base)
         else:
             if static is not None:
                 footprints = Footprints.concat([static, footprints])
@@ -410,19 +427,14 @@ class GridSensor:
             obs[:, self._agent_channels["agent"]] = np.minimum(everyone, 1.0)
         return obs if self.frame == "world" else np.ascontiguousarray(obs)
 
-    def _draw(self, fp: Footprints, poses: np.ndarray, n_layers: int):
+    def _draw(self, fp: Footprints, poses: np.ndarray, n_layers: int, out=None):
         """Rasterise footprints into the value layers plus one layer per agent index."""
-        is_box_agent, is_disc_agent = fp.box_agent >= 0, fp.disc_agent >= 0
-        agent_layer = self._n_value_layers if self._agent_channels else None
-        if agent_layer is not None:
-            box_layer = np.where(is_box_agent, agent_layer + fp.box_agent,
-                                 self._kind_layer[fp.box_kind])
-            disc_layer = np.where(is_disc_agent, agent_layer + fp.disc_agent,
-                                  self._kind_layer[fp.disc_kind])
-        else:
-            box_layer = np.where(is_box_agent, -1, self._kind_layer[fp.box_kind])
-            disc_layer = np.where(is_disc_agent, -1, self._kind_layer[fp.disc_kind])
-        box_value = np.where(is_box_agent, 1.0, self._kind_value[fp.box_kind])
-        disc_value = np.where(is_disc_agent, 1.0, self._kind_value[fp.disc_kind])
-        return rasterize(fp, poses, self.shape, self.cell_size, box_layer, box_value,
-                         disc_layer, disc_value, n_layers)
+        if self._agent_channels:
+            # agent footprints go to layer first_agent + agent index (their kind maps to 0)
+            box_layer = self._kind_layer[fp.box_kind] + np.maximum(fp.box_agent, 0)
+            disc_layer = self._kind_layer[fp.disc_kind] + np.maximum(fp.disc_agent, 0)
+        else:  # the agent kind maps to -1: agents are not drawn
+            box_layer = self._kind_layer[fp.box_kind]
+            disc_layer = self._kind_layer[fp.disc_kind]
+        return rasterize(fp, poses, self.shape, self.cell_size, box_layer, disc_layer, n_layers,
+                         self._layer_value if self._scaled else None, out)
