@@ -133,6 +133,7 @@ class ArenaEnv(ParallelEnv):
         self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
         self.agent_name_mapping = {a: i for i, a in enumerate(self.possible_agents)}
         self.sensor = self._make_sensor(frame, self.RL_GRID, self.rl_cell_size, self.RL_CHANNELS)
+        self._frame_sensors = {frame: self.sensor}
         self.state_sensor = self._make_sensor(
             "world", self.RL_GRID, self.rl_cell_size,
             tuple(Channel("agent") if c.name == "self" else c for c in self.RL_CHANNELS
@@ -389,6 +390,22 @@ class ArenaEnv(ParallelEnv):
             raise ValueError(f"unknown agent {agent!r}; allowed: {self.possible_agents}")
         return self._observe([agent])[agent]
 
+    def grid_observation(self, agent: str, frame: str | None = None) -> np.ndarray:
+        """``agent``'s RL grid of the current scene in ``frame`` (default: the env's own frame),
+        for comparing the frames on one scene; the env's own observations are unchanged."""
+        if agent not in self.agent_name_mapping:
+            raise ValueError(f"unknown agent {agent!r}; allowed: {self.possible_agents}")
+        frame = self.frame if frame is None else frame
+        if frame not in FRAMES:
+            raise ValueError(f"unknown frame {frame!r}; allowed: {list(FRAMES)}")
+        if frame not in self._frame_sensors:
+            self._frame_sensors[frame] = self._make_sensor(frame, self.RL_GRID,
+                                                           self.rl_cell_size, self.RL_CHANNELS)
+        poses = self.agent_poses()
+        return self._frame_sensors[frame].observe(
+            self._dynamic_footprints(poses), poses, observers=[self.agent_name_mapping[agent]],
+            static=self._static)[0]
+
     def state(self) -> np.ndarray:
         """The global state for a centralised critic: the world-frame grid of the RL channels
         with all agents in one ``agent`` channel, shape ``state_space.shape``."""
@@ -404,9 +421,13 @@ class ArenaEnv(ParallelEnv):
         if not 0 <= reference_agent < self.n_agents:
             raise ValueError(f"reference_agent must be in [0, {self.n_agents - 1}], got "
                              f"{reference_agent!r}")
-        sensor = self.ground_truth_sensor(frame)
-        return sensor.observe(self.footprints(), self.agent_poses(),
-                              observers=[reference_agent])[0]
+        key = ("ground_truth", frame)
+        if key not in self._frame_sensors:
+            self._frame_sensors[key] = self.ground_truth_sensor(frame)
+        poses = self.agent_poses()
+        return self._frame_sensors[key].observe(self._dynamic_footprints(poses), poses,
+                                                observers=[reference_agent],
+                                                static=self._static)[0]
 
     # -- rendering --------------------------------------------------------------------------
     def render(self):

@@ -14,7 +14,8 @@ Ground truth         puck, agent at 64 x 128 cells of 0.64 (REFERENCE.md section
 authors rebuilt it in Unity). A stadium arena, 70 long (east-west) and 40 wide: a straight section
 30 long between two half-disc caps of radius 20. Each episode draws a number of pucks uniformly
 from ``[min_pucks, max_pucks]`` (2 to 16, the paper) and about 1.5 times as many target points
-(rounded half up), uniform in the arena at least ``TARGET_MARGIN`` from the wall. A puck's target
+(rounded half up). Pucks and targets are uniform in the arena at least ``OBJECT_MARGIN`` (5)
+from the wall, so that at the start an agent fits between any puck and the wall. A puck's target
 is whichever target point is nearest to it now, so several pucks may share one. Start states have
 no puck within ``distance_threshold`` of a target, no overlapping agents or pucks, and everything
 inside the stadium; agents start at random headings.
@@ -58,6 +59,9 @@ a floor piece: one convex polygon reaching the walls' inner faces) and its heigh
 randomisation for the camera data), from a generator seeded by the episode's seed; otherwise the
 colours are the fixed :data:`PIECE_COLORS`. The option does not change the layouts drawn.
 
+**Privileged state** for heuristics and cameras: ``env.targets`` ``(n_targets, 2)``,
+``env.puck_positions()``, ``env.placed`` (one flag per puck), ``env.nearest_targets()``.
+
 **Agent vector.** The authors' agents also saw a 4-vector (velocity, distance and angle to the
 nearest target); it is not part of the observation here, so that the grid frame is the only
 difference between compared agents, but :meth:`PlanarConstructionEnv.agent_vectors` computes it.
@@ -96,6 +100,7 @@ AGENT_SPEED = 3.0
 AGENT_PUSH = 300.0  # N; design: 3 u/s within one decision when free, 60 x a puck's friction
 PUCK_RADIUS = 1.5  # REFERENCE.md section 5
 PUCK_MASS = 1.0  # REFERENCE.md section 5
+MAX_PUCKS = 16  # the paper: 2 to 16 pucks per round
 #: N; design. The original's pucks have no drag, but a Unity rigid body still rubs on the floor;
 #: a top-down model needs this Coulomb friction (mu = 0.5 at g = 9.81) or a pushed puck would
 #: slide forever. A puck let go at 3 u/s stops within 0.9 u.
@@ -105,8 +110,11 @@ PUCK_HEIGHT = 1.0  # design, for the cameras
 PLACEMENT_REWARD = 12.0  # group reward for placing every puck (REFERENCE.md section 5)
 TARGETS_PER_PUCK = 1.5  # REFERENCE.md section 5
 TARGET_RADIUS = 0.5  # design: footprint of a target point in the grids
-TARGET_MARGIN = 3.0  # design: targets lie this far inside the wall, so a puck can cover them
 SPAWN_GAP = 0.5  # design: free space between any two spawned discs and between them and walls
+#: design: pucks, and the targets "sampled like the pucks" (REFERENCE.md section 5), start this
+#: far inside the wall, so that an agent fits between any puck and the wall: at the start every
+#: puck can be pushed in every direction. (A puck against a wall can only slide along it.)
+OBJECT_MARGIN = PUCK_RADIUS + 2 * AGENT_RADIUS + SPAWN_GAP
 SPAWN_POOL = 1024  # candidate points drawn per layout attempt
 SPAWN_ATTEMPTS = 200  # layouts tried before giving up
 RL_ROWS, RL_COLS = 32, 64  # the paper's Table 1 (32 x 64)
@@ -195,8 +203,12 @@ def _stadium_layout():
         pieces.append(Piece(PIECES[i], "wall", tuple(_box_corners(c, wh, a)
                                                       for c, wh, a, p in walls if p == i),
                             WALL_HEIGHT))
-    west = [(0.0, R)] + vertices[2][1:-1] + [(0.0, -R)]  # north -> west -> south, CCW
-    east = [(0.0, -R)] + vertices[3][1:-1] + [(0.0, R)]  # south -> east -> north, CCW
+    # The floor reaches the walls' inner faces: the straight walls' (y = +-R) up to where they
+    # cross the first cap box's inner face, then the caps' inner polygon.
+    (x0, y0), (x1, y1) = vertices[3][0], vertices[3][1]
+    corner = x0 + (-R - y0) / (y1 - y0) * (x1 - x0)
+    west = [(0.0, R), (-corner, R)] + vertices[2][1:-1] + [(-corner, -R), (0.0, -R)]  # CCW
+    east = [(0.0, -R), (corner, -R)] + vertices[3][1:-1] + [(corner, R), (0.0, R)]  # CCW
     for name, poly in (("west_floor", west), ("east_floor", east)):
         pieces.append(Piece(name, "floor", (np.array(poly),), 0.0))
     return walls, tuple(pieces)
@@ -205,14 +217,10 @@ def _stadium_layout():
 _WALLS, _PIECES = _stadium_layout()
 
 
-def _pucks_in_range(x):
-    return int_in(1, 16)(x)
-
-
 OPTIONS = {
     "n_agents": Option(6, int_in(1, 8), "number of agents"),
-    "min_pucks": Option(2, _pucks_in_range, "fewest pucks in an episode"),
-    "max_pucks": Option(16, _pucks_in_range, "most pucks in an episode"),
+    "min_pucks": Option(2, int_in(1, MAX_PUCKS), "fewest pucks in an episode"),
+    "max_pucks": Option(MAX_PUCKS, int_in(1, MAX_PUCKS), "most pucks in an episode"),
     "distance_threshold": Option(4.0, float_in(1.0, 32.0),
                                  "a puck this close to a target point is placed"),
     "max_steps": Option(1000, int_in(1, 100_000), "decisions before truncation"),
@@ -300,8 +308,8 @@ class PlanarConstructionEnv(ArenaEnv):
         clear of each other is drawn again."""
         threshold = self.distance_threshold
         for _ in range(SPAWN_ATTEMPTS):
-            targets = self._interior_points(rng, self.n_targets, TARGET_MARGIN)
-            pool = self._interior_points(rng, SPAWN_POOL, PUCK_RADIUS + SPAWN_GAP)
+            targets = self._interior_points(rng, self.n_targets, OBJECT_MARGIN)
+            pool = self._interior_points(rng, SPAWN_POOL, OBJECT_MARGIN)
             d2 = ((pool[:, None, :] - targets[None]) ** 2).sum(-1).min(axis=1)
             pucks = self._clear_subset(pool[d2 > threshold ** 2], PUCK_RADIUS, self.n_pucks, [])
             if pucks is None:
@@ -387,7 +395,8 @@ class PlanarConstructionEnv(ArenaEnv):
                 self.placed[newly] = True
                 events = ["puck_placed"] * int(newly.size)
         reward = PLACEMENT_REWARD / self.n_pucks * len(events)
-        return reward, events, [], bool(self.placed.all())
+        self.success = bool(self.placed.all())
+        return reward, events, [], self.success
 
     # -- for heuristics, cameras and renderers ----------------------------------------------
     def puck_positions(self) -> np.ndarray:
@@ -404,8 +413,8 @@ class PlanarConstructionEnv(ArenaEnv):
     def agent_vectors(self) -> np.ndarray:
         """The authors' extra 4-vector per agent (REFERENCE.md section 5), ``(n_agents, 4)``:
         the agent's velocity / ``AGENT_SPEED`` along its frame's right and up (world: east,
-        north; ego: right, forward), the distance to the nearest target point / 32, and its bearing from "up" (north,
-        or the heading in ego frames), counter-clockwise, / 180 deg."""
+        north; ego: right, forward), the distance to the nearest target point / 32, and that
+        point's bearing from "up", counter-clockwise, / 180 deg."""
         poses = self.agent_poses()
         vel = np.array([body.velocity for body in self._bodies], dtype=np.float64)
         up = np.full(self.n_agents, np.pi / 2) if self.frame == "world" else poses[:, 2]
@@ -422,55 +431,91 @@ class PlanarConstructionEnv(ArenaEnv):
         return self.num_steps * SUBSTEPS
 
 
-def planar_construction_heuristic(env: PlanarConstructionEnv) -> dict:
+def planar_construction_heuristic(env: PlanarConstructionEnv, observations=None) -> dict:
     """A scripted team (privileged state): each agent takes an unplaced puck (greedy
-    assignment by distance, distinct pucks while there are enough), walks round to the point
-    behind the puck on the far side from the puck's nearest target, then pushes it there.
+    assignment, distinct pucks while there are enough), walks round to the point behind the
+    puck on the far side from the puck's nearest target, then pushes it there.
+
+    Args:
+        env: a reset env, in any frame.
+        observations: not read (the signature of :mod:`hevbook.envs.rollout` policies).
 
     Returns:
         ``{agent: action}`` for every live agent, in the env's frame.
     """
-    poses = env.agent_poses()
-    pucks = env.puck_positions()
-    todo = np.flatnonzero(~env.placed)
     actions = {a: env.action_toward(a, (0.0, 0.0)) for a in env.agents}
-    if todo.size == 0:
+    todo = np.flatnonzero(~env.placed)
+    if todo.size == 0 or not env.agents:
         return actions
-    p = pucks[todo]
+    poses = env.agent_poses()
+    every_puck = env.puck_positions()
+    p = every_puck[todo]
     to_target = env.nearest_targets(p) - p
     u = to_target / np.maximum(np.linalg.norm(to_target, axis=1, keepdims=True), 1e-9)
     contact = AGENT_RADIUS + PUCK_RADIUS
     behind = p - u * (contact + 0.3)
+    # A behind point in the wall cannot be reached: take the nearest reachable point instead,
+    # and push obliquely from there (a puck at the wall can only slide along it).
+    depth = stadium_signed_distance(behind) + AGENT_RADIUS + 0.2
+    outside = depth > 0
+    if outside.any():
+        b = behind[outside]
+        centre = np.column_stack([np.clip(b[:, 0], -HALF_STRAIGHT, HALF_STRAIGHT),
+                                  np.zeros(len(b))])
+        inward = (centre - b) / np.maximum(np.linalg.norm(centre - b, axis=1, keepdims=True),
+                                           1e-9)
+        behind[outside] = b + inward * depth[outside, None]
+        push = p[outside] - behind[outside]
+        u[outside] = push / np.maximum(np.linalg.norm(push, axis=1, keepdims=True), 1e-9)
     live = [env.agent_name_mapping[a] for a in env.agents]
-    # greedy assignment: the closest (agent, puck) pair first; a puck already near its target
-    # counts as closer, so nearly finished work is finished first
-    cost = np.linalg.norm(poses[live, None, :2] - behind[None], axis=2) \
+    pos = poses[live, :2]
+    # Greedy assignment, cheapest (agent, puck) pair first; a puck near its target is cheaper,
+    # so nearly finished work is finished first.
+    cost = np.linalg.norm(pos[:, None] - behind[None], axis=2) \
         + 0.5 * np.linalg.norm(to_target, axis=1)[None]
     assignment = {}
-    free_agents, free_pucks = set(range(len(live))), set(range(len(todo)))
     for flat in np.argsort(cost, axis=None):
         ai, pj = divmod(int(flat), len(todo))
-        if ai in free_agents and pj in free_pucks:
+        if ai not in assignment and pj not in assignment.values():
             assignment[ai] = pj
-            free_agents.discard(ai)
-            free_pucks.discard(pj)
-            if not free_agents or not free_pucks:
+            if len(assignment) == min(len(live), len(todo)):
                 break
     for ai, pj in assignment.items():
         agent = env.possible_agents[live[ai]]
-        pos = poses[live[ai], :2]
-        rel = pos - p[pj]
+        rel = pos[ai] - p[pj]
         along = float(rel @ u[pj])  # negative: behind the puck
         side = rel - along * u[pj]
         lateral = float(np.linalg.norm(side))
-        if along < -0.5 * contact and lateral < 0.6:
+        if along < 0 and lateral < 1.0:
             # lined up behind: push through the puck's centre towards the target
-            direction = (p[pj] - pos) / max(np.linalg.norm(p[pj] - pos), 1e-9) + u[pj]
-        elif along > -contact and lateral < contact + 0.5:
-            # beside or in front: step round the puck on the side the agent is already on
+            actions[agent] = env.action_toward(
+                agent, -rel / max(float(np.linalg.norm(rel)), 1e-9) + u[pj])
+            continue
+        # Three regions with margins between them, so that no agent dithers on a boundary:
+        if along <= -(contact + 0.1):
+            # behind the puck already: close in on the line behind it, the further back the
+            # further out, so that even a compass heading never takes the agent forward
+            goal = behind[pj] - u[pj] * (0.5 * min(lateral, 3.0))
+        elif lateral < contact + 0.5:
+            # beside or in front: step out sideways (away from a wall on that side, backwards)
             n = side / lateral if lateral > 1e-6 else np.array([-u[pj, 1], u[pj, 0]])
-            direction = p[pj] + n * (contact + 1.0) - u[pj] * contact - pos
+            goal = p[pj] + n * (contact + 1.0) + u[pj] * along
+            if stadium_signed_distance(goal) > -AGENT_RADIUS:
+                goal = pos[ai] - u[pj] * contact
         else:
-            direction = behind[pj] - pos
+            goal = pos[ai] - u[pj] * (along + contact + 0.6)  # clear sideways: go back
+        direction = goal - pos[ai]
+        direction = direction / max(float(np.linalg.norm(direction)), 1e-9)
+        # walking, not pushing: keep clear of the other pucks so as not to shove them about
+        away = pos[ai] - every_puck
+        dist = np.linalg.norm(away, axis=1)
+        near = dist < contact + 1.5
+        near[todo[pj]] = False
+        for d, r in zip(away[near], dist[near]):
+            d = d / max(r, 1e-9)
+            if d @ direction < 0:  # heading towards it: slide round it
+                tangent = np.array([-d[1], d[0]])
+                tangent = tangent if tangent @ direction >= 0 else -tangent
+                direction = direction + (contact + 1.5 - r) / 1.5 * (0.5 * d + tangent)
         actions[agent] = env.action_toward(agent, direction)
     return actions

@@ -1,5 +1,6 @@
-"""Drawing: top-down debug images and episode animations (cameras come later)."""
+"""Drawing: top-down debug images, grid pictures and episode animations (cameras come later)."""
 
+from .grids import CHANNEL_COLORS, grid_rgb
 from .topdown import KIND_COLORS, episode_animation, render_topdown
 
-__all__ = ["KIND_COLORS", "episode_animation", "render_topdown"]
+__all__ = ["CHANNEL_COLORS", "KIND_COLORS", "episode_animation", "grid_rgb", "render_topdown"]
