@@ -384,6 +384,10 @@ class ArenaEnv(ParallelEnv):
                                     static=self._static)
         return {a: grids[k] for k, a in enumerate(agents)}
 
+    def observations(self) -> dict:
+        """The current grid observations of all live agents, as ``step()`` returns them."""
+        return self._observe()
+
     def observe(self, agent: str) -> np.ndarray:
         """The current grid observation of one agent."""
         if agent not in self.agent_name_mapping:

@@ -7,7 +7,8 @@ Action space         ``world``: ``MultiDiscrete([3, 3])``; ``ego``, ``ego_forwar
 Observation          ``Box(0, 1, (5, 32, 64), float32)``: target, puck (placed 0.5), self,
                      allies, wall; cells of 1.28, rows along "up" (north or the heading)
 State                ``Box(0, 1, (4, 32, 64), float32)``: target, puck, agent, wall (world frame)
-Ground truth         puck, agent at 64 x 128 cells of 0.64 (REFERENCE.md section 6)
+Ground truth         puck (placed or not), agent at 64 x 128 cells of 0.64 (REFERENCE.md
+                     section 6)
 ===================  ==========================================================================
 
 **Task** (REFERENCE.md section 5; Strickland and Vardy's planar construction, as the paper's
@@ -22,10 +23,11 @@ inside the stadium; agents start at random headings.
 
 **Placement latching.** A puck is *placed* the first time it comes within ``distance_threshold``
 of any target point; it stays placed for the rest of the episode, wherever it is pushed later.
-A placed puck stays on the floor: it is still an obstacle and still pushable (the original leaves
-it there too, and a construction that vanished would not be one), and it stays visible, at half
-value in the ``puck`` channel, so a policy can tell finished work from unfinished. The test runs
-once per decision; a puck moves about 0.3 u in a decision, well under the smallest threshold.
+A placed puck stays on the floor: it is still an obstacle and still pushable (nothing in the
+task removes it, and a construction that vanished would not be one), and it stays visible, at
+half value in the ``puck`` channel, so that a policy can tell finished work from unfinished.
+The test runs once per decision; a puck moves about 0.3 u in a decision, well under the smallest
+threshold.
 
 **Rewards.** Each newly placed puck gives the team ``12 / n_pucks`` (12 in an episode where every
 puck is placed, as in Push Block); every physics step costs ``1 / (5 max_steps)``, so every
@@ -47,8 +49,9 @@ with cells of 1.28: the arena's 40 x 70 plus 2.4 % so that the straight walls sh
 rows (with cells of exactly 1.25 they would lie just outside the grid). The ego frames use the
 same 32 x 64 shape with the rows along the agent's heading, so the three frames see the same
 number of cells; the ego grid therefore reaches 20.5 ahead and behind and 41 to each side.
-Target points are drawn as discs of radius ``TARGET_RADIUS`` (the paper's pictures show small
-target markers, not the threshold circle, which depends on the curriculum stage).
+Target points are drawn as discs of radius ``TARGET_RADIUS`` (0.5): the paper only says they are
+observed through the grid sensor; a small marker, not the threshold circle, keeps the channel the
+same across the curriculum, whose threshold shrinks from 32 to 4.
 
 **Pieces and colours.** Walls and floor are six pieces (:data:`PIECES`): the north and south
 straight walls, the west and east caps, the west and east halves of the floor. ``env.pieces``
@@ -66,9 +69,19 @@ colours are the fixed :data:`PIECE_COLORS`. The option does not change the layou
 nearest target); it is not part of the observation here, so that the grid frame is the only
 difference between compared agents, but :meth:`PlanarConstructionEnv.agent_vectors` computes it.
 
-**Options** (``make_env`` keywords; defaults are the paper's): see :data:`OPTIONS`.
-Presets: ``small`` and the curriculum stages ``stage0`` .. ``stage3``: see :data:`PRESETS` and
-:func:`curriculum`.
+**Options** (``make_env`` keywords; defaults are the paper's, see :data:`OPTIONS`):
+
+======================  =======  =============================================================
+``n_agents``            6        1 to 8
+``min_pucks``           2        fewest pucks in an episode, 1 to 16
+``max_pucks``           16       most pucks in an episode, ``min_pucks`` to 16
+``distance_threshold``  4.0      placement distance, 1 to 32 (the authors' last curriculum stage)
+``max_steps``           1000     decisions before truncation
+``randomize_colors``    False    new wall and floor colours at every step
+======================  =======  =============================================================
+
+Presets: ``small`` and the curriculum stages ``stage0`` .. ``stage3`` (see :data:`PRESETS` and
+:func:`curriculum`).
 
 Version history: v0 (hevbook 0.1.0).
 """
@@ -291,6 +304,7 @@ class PlanarConstructionEnv(ArenaEnv):
                                    friction_force=PUCK_FRICTION_FORCE,
                                    friction_torque=PUCK_FRICTION_TORQUE, collision_type=CT_PUCK)
             for p in pucks]
+        self._puck_ids = np.array([body.id for body in self._pucks], dtype=np.int64)
         self.placed = np.zeros(self.n_pucks, dtype=bool)
         self._puck_radius = np.full(self.n_pucks, PUCK_RADIUS)
         for i, p in enumerate(agents):
@@ -400,9 +414,13 @@ class PlanarConstructionEnv(ArenaEnv):
 
     # -- for heuristics, cameras and renderers ----------------------------------------------
     def puck_positions(self) -> np.ndarray:
-        """``(n_pucks, 2)`` centres of the pucks (placed ones included)."""
-        return np.array([body.position for body in self._pucks],
-                        dtype=np.float64).reshape(-1, 2)
+        """``(n_pucks, 2)`` centres of the pucks (placed ones included), read once per
+        decision like :meth:`agent_poses` (the rules, the grids and a heuristic share it)."""
+        key = (self._world, self.num_steps)
+        if getattr(self, "_puck_key", None) != key:
+            self._puck_key = key
+            self._puck_xy = self._world.body_poses(self._puck_ids)[:, :2]
+        return self._puck_xy.copy()
 
     def nearest_targets(self, points=None) -> np.ndarray:
         """The nearest target point to each of ``points`` ``(n, 2)`` (default: the pucks)."""

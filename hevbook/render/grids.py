@@ -11,8 +11,10 @@ CHANNEL_COLORS = {
     "block": (200, 30, 30), "goal": (150, 225, 150), "wall": (110, 110, 120),
     "door": (150, 100, 40), "portal": (150, 80, 200), "key": (240, 200, 30),
     "dragon": (20, 120, 40), "target": (255, 140, 0), "puck": (210, 40, 40),
+    "placed_puck": (120, 40, 40),
 }
-_BACKGROUND = (245, 243, 238)
+#: colour of an empty cell.
+GRID_BACKGROUND = (245, 243, 238)
 
 
 def grid_rgb(grid: np.ndarray, channel_names, cell_px: int = 1) -> np.ndarray:
@@ -30,14 +32,14 @@ def grid_rgb(grid: np.ndarray, channel_names, cell_px: int = 1) -> np.ndarray:
         raise ValueError(f"grid of shape {grid.shape} needs one name per channel, got "
                          f"{len(names)} names {names}")
     img = np.empty((*grid.shape[1:], 3), dtype=np.float32)
-    img[:] = _BACKGROUND
+    img[:] = GRID_BACKGROUND
     rank = {"allies": 1, "agent": 2, "self": 3}  # agents on top, the observer last
     order = sorted(range(len(names)), key=lambda c: rank.get(names[c], 0))
     for c in order:
         value = grid[c][..., None]
         color = np.array(CHANNEL_COLORS.get(names[c], (90, 90, 90)), dtype=np.float32)
         shade = 0.35 + 0.65 * value  # value 1 is the full colour, small values are lighter
-        paint = _BACKGROUND + (color - _BACKGROUND) * shade
+        paint = GRID_BACKGROUND + (color - GRID_BACKGROUND) * shade
         img = np.where(value > 0, paint, img)
     img = img.astype(np.uint8)
     if cell_px > 1:

@@ -363,6 +363,24 @@ class GridSensor:
         return np.stack([x + R * np.sin(th) + U * np.cos(th),
                          y - R * np.cos(th) + U * np.sin(th)], axis=-1)
 
+    def cell_of(self, points, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The cell that each world point ``(..., 2)`` falls in, for a grid at ``pose``: the
+        inverse of :meth:`cell_centers`.
+
+        Returns:
+            ``(row, col, inside)``: indices clipped into the grid, and whether the point lies
+            inside it.
+        """
+        x, y, th = pose
+        H, W = self.shape
+        d = np.asarray(points, dtype=np.float64) - (x, y)
+        right = d[..., 0] * np.sin(th) - d[..., 1] * np.cos(th)
+        up = d[..., 0] * np.cos(th) + d[..., 1] * np.sin(th)
+        col = np.floor(right / self.cell_size + W / 2).astype(np.int64)
+        row = np.floor(H / 2 - up / self.cell_size).astype(np.int64)
+        inside = (row >= 0) & (row < H) & (col >= 0) & (col < W)
+        return row.clip(0, H - 1), col.clip(0, W - 1), inside
+
     def observe(self, footprints: Footprints, agent_poses: np.ndarray, observers=None,
                 static: Footprints | None = None) -> np.ndarray:
         """The grids of the observing agents.
