@@ -16,8 +16,11 @@ from datetime import datetime, timezone
 
 import numpy as np
 
-#: targets of ``bench envs``: minimum ratio to mpe2's rate (aim in the comment).
+#: targets of ``bench envs``: the least ratio to mpe2's rate in every frame.
 ENV_TARGETS = {"push_block": 1.5, "dungeon_escape": 1.5, "planar_construction": 0.5}
+#: options of the benchmarked envs: the paper's defaults, with Planar Construction at its
+#: largest (16 pucks) so the figure is the worst case.
+BENCH_OPTIONS = {"planar_construction": {"min_pucks": 16, "max_pucks": 16}}
 
 
 def _steps_per_second(make, steps: int, repeats: int, seed: int = 0) -> float:
@@ -92,9 +95,12 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
     rows = []
     for name in envs:
         for frame in frames:
-            rate = _steps_per_second(lambda: hevbook.make_env(name, frame=frame), steps, repeats)
+            options = BENCH_OPTIONS.get(name, {})
+            rate = _steps_per_second(lambda: hevbook.make_env(name, frame=frame, **options),
+                                     steps, repeats)
             n_agents = hevbook.make_env(name).n_agents
-            row = {"env": name, "frame": frame, "agents": n_agents, "steps_per_s": rate,
+            row = {"env": name, "frame": frame, "agents": n_agents, "options": options,
+                   "steps_per_s": rate,
                    "ratio": rate / peer["steps_per_s"] if peer else None,
                    "target": ENV_TARGETS.get(name)}
             rows.append(row)

@@ -124,13 +124,15 @@ def _rows(n_rows: int) -> np.ndarray:
     return _ROWS[n_rows]
 
 
-def _box_columns(u, v, cos_a, sin_a, h1, h2, n_rows):
-    """Per row, the open interval of column coordinates ``x`` whose cells meet the box.
+def _box_columns(u, v, cos_a, sin_a, h1, h2, rows):
+    """Per row, the open interval of column coordinates whose cells meet the box.
 
     Inputs are (P, N) (or broadcast to it) in cell units: the box's centre ``(u, v)`` (``u``
-    along columns, ``v`` along rows), its first axis ``(cos a, sin a)`` and its half extents
-    ``h1, h2``. Returns ``lo, hi`` of shape (P, N, n_rows): cell ``(r, c)`` meets the box iff
-    ``lo < c + 0.5 < hi``; an empty interval has ``hi <= lo``.
+    along columns minus one half, ``v`` along rows), its first axis ``(cos a, sin a)`` and its
+    half extents ``h1, h2``; ``rows`` are the centres ``r + 0.5`` of the rows to consider, as
+    (R, 1, 1) or (R, P, N). Returns ``lo, hi`` of shape (R, P, N): cell ``(r, c)`` meets the box
+    iff ``lo < c < hi``; an empty interval has ``hi <= lo``. Rows come first so that numpy's
+    inner loops run over the long (P, N) axes.
 
     The separating-axis test of a unit cell against the box has four axes: the cell's own (the
     box's bounding box, ``|dx| < ex`` and ``|dv| < ey``) and the box's two, where
@@ -145,35 +147,34 @@ def _box_columns(u, v, cos_a, sin_a, h1, h2, n_rows):
     # Three constraints stacked: axis e1 = (cos a, sin a), axis e2 = (-sin a, cos a), and the
     # box's bounding box along the columns. Per constraint, the slope of the interval's centre
     # in dv and its half width (written into one buffer: fewer numpy calls than stacking).
-    buf = np.empty((2, 3, *u.shape))
+    buf = np.empty((2, 3, 1, *u.shape))
     slope, width = buf[0], buf[1]
-    np.multiply(np.sign(cos_a), sin_a, out=slope[0])
-    slope[0] /= k1
-    np.multiply(np.sign(sin_a), cos_a, out=slope[1])
-    slope[1] /= -k2
+    np.multiply(np.sign(cos_a), sin_a, out=slope[0, 0])
+    slope[0, 0] /= k1
+    np.multiply(np.sign(sin_a), cos_a, out=slope[1, 0])
+    slope[1, 0] /= -k2
     slope[2] = 0.0
-    np.add(h1, widen, out=width[0])
-    width[0] /= k1
-    np.add(h2, widen, out=width[1])
-    width[1] /= k2
+    np.add(h1, widen, out=width[0, 0])
+    width[0, 0] /= k1
+    np.add(h2, widen, out=width[1, 0])
+    width[1, 0] /= k2
+    np.add(h1 * ac + h2 * as_, 0.5, out=width[2, 0])
     ey = h1 * as_ + h2 * ac + 0.5
-    np.add(h1 * ac + h2 * as_, 0.5, out=width[2])
-    dv = _rows(n_rows) - v[..., None]  # (P, N, R)
-    centre = u[..., None] - dv * slope[..., None]  # (3, P, N, R), in column coordinates
-    lo = (centre - width[..., None]).max(axis=0)
-    hi = (centre + width[..., None]).min(axis=0)
-    hi[np.abs(dv) >= ey[..., None]] = -np.inf
-    return lo, hi
+    dv = rows - v  # (R, P, N)
+    centre = u - dv * slope  # (3, R, P, N), in column coordinates
+    lo = (centre - width).max(axis=0)
+    hi = (centre + width).min(axis=0)
+    return lo, np.where(np.abs(dv) < ey, hi, -np.inf)
 
 
-def _disc_columns(u, v, radius, n_rows):
-    """Per row, the open interval of column coordinates ``x`` whose cells meet the disc: the
-    cell's clamped distance to the centre is below the radius."""
-    dv = _rows(n_rows) - v[..., None]
+def _disc_columns(u, v, radius, rows):
+    """Per row, the open interval of column coordinates whose cells meet the disc: the cell's
+    clamped distance to the centre is below the radius (arguments as for boxes)."""
+    dv = rows - v
     dy = np.maximum(np.abs(dv) - 0.5, 0.0)
-    r2 = (radius ** 2)[:, None] - dy * dy
+    r2 = radius ** 2 - dy * dy
     half = np.where(r2 > 0, 0.5 + np.sqrt(np.maximum(r2, 0.0)), -np.inf)
-    return u[..., None] - half, u[..., None] + half
+    return u - half, u + half
 
 
 def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int], cell_size: float,
@@ -221,27 +222,72 @@ def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int],
         if is_box:
             half = footprints.box_half[keep] / cell_size
             a = th - (footprints.box_angle[keep] + np.pi / 2)
-            lo, hi = _box_columns(u, v, np.cos(a), np.sin(a), half[:, 0], half[:, 1], H)
+            cos_a, sin_a = np.cos(a), np.sin(a)
+            extent = half[:, 0] * np.abs(sin_a) + half[:, 1] * np.abs(cos_a)  # rows, half
         else:
-            lo, hi = _disc_columns(u, v, footprints.disc_radius[keep] / cell_size, H)
-        # open interval (lo, hi) of c  ->  integer columns c_lo..c_hi inside the grid
-        with np.errstate(invalid="ignore"):
-            c_lo = np.floor(np.clip(lo, -1.0, W)) + 1
-            c_hi = np.ceil(np.clip(hi, -1.0, W)) - 1
-            hit = c_hi >= c_lo  # False where an end is nan (a box that only touches a row)
-        p_idx, n_idx, r_idx = np.nonzero(hit)
-        if p_idx.size == 0:
-            continue
-        start = c_lo[hit].astype(np.int64)
-        count = c_hi[hit].astype(np.int64) - start + 1
-        row_base = ((p_idx * n_layers + layer[n_idx]) * H + r_idx) * W + start
-        ends = np.cumsum(count)
-        flat = np.arange(ends[-1]) + np.repeat(row_base - (ends - count), count)
-        if layer_value is None:
-            flat_out[flat] = 1.0
-        else:
-            flat_out[flat] = np.repeat(layer_value[layer[n_idx]], count)
+            radius = footprints.disc_radius[keep] / cell_size
+            extent = np.broadcast_to(radius, u.shape)
+        # Only the rows a footprint can touch are computed: small footprints in a window of
+        # rows around them, large ones (long walls) over the whole grid.
+        small = extent.max(axis=0) < _WINDOW_MAX_EXTENT
+        groups = [(np.flatnonzero(small), True), (np.flatnonzero(~small), False)] \
+            if u.size * H > _WINDOW_MIN_WORK and small.any() else [(slice(None), False)]
+        for idx, windowed in groups:
+            if not isinstance(idx, slice) and idx.size == 0:
+                continue
+            ug, vg = u[:, idx], v[:, idx]
+            if windowed:
+                n_win = int(np.ceil(2 * extent[:, idx].max())) + 3
+                first = np.floor(vg - extent[:, idx]).astype(np.int64) - 1  # (P, n)
+                row_idx = first + np.arange(n_win)[:, None, None]  # (R, P, n)
+                rows = row_idx + 0.5
+            else:
+                row_idx, rows = None, _rows(H)[:, None, None]
+            if is_box:
+                lo, hi = _box_columns(ug, vg, cos_a[:, idx], sin_a[:, idx], half[idx, 0],
+                                      half[idx, 1], rows)
+            else:
+                lo, hi = _disc_columns(ug, vg, radius[idx], rows)
+            _fill(flat_out, lo, hi, layer[idx], row_idx, n_layers, H, W,
+                  layer_value)
     return out
+
+
+#: footprints whose half extent along the rows is below this many cells get a window of rows
+_WINDOW_MAX_EXTENT = 6.0
+#: window only when the whole-grid interval arrays would be at least this large
+_WINDOW_MIN_WORK = 3000
+
+
+def _fill(flat_out, lo, hi, layer, row_idx, n_layers, H, W, layer_value):
+    """Write the covered cells of open column intervals ``(lo, hi)`` per (row, pose, footprint)
+    into the flat ``(P, n_layers, H, W)`` output; ``row_idx`` (R, P, N) gives each row's grid
+    row (None: rows 0..H-1)."""
+    # open interval (lo, hi) of c  ->  integer columns c_lo..c_hi inside the grid
+    with np.errstate(invalid="ignore"):
+        c_lo = np.floor(np.maximum(lo, -1.0)) + 1
+        c_hi = np.ceil(np.minimum(hi, W)) - 1
+        hit = c_hi >= c_lo  # False where an end is nan (a box that only touches a row)
+    if row_idx is not None:
+        hit &= (row_idx >= 0) & (row_idx < H)
+    # flat indices into the (R, P, N) mask: np.nonzero of a 3-d mask is much slower
+    f = np.flatnonzero(hit)
+    if f.size == 0:
+        return
+    _, n_poses, n_fp = hit.shape
+    r_idx, rest = np.divmod(f, n_poses * n_fp)
+    p_idx, n_idx = np.divmod(rest, n_fp)
+    if row_idx is not None:
+        r_idx = row_idx.reshape(-1)[f]
+    start = c_lo.reshape(-1)[f].astype(np.int64)  # the clamps above keep both inside the grid
+    count = c_hi.reshape(-1)[f].astype(np.int64) - start + 1
+    row_base = ((p_idx * n_layers + layer[n_idx]) * H + r_idx) * W + start
+    ends = np.cumsum(count)
+    flat = np.arange(ends[-1]) + np.repeat(row_base - (ends - count), count)
+    if layer_value is None:
+        flat_out[flat] = 1.0
+    else:
+        flat_out[flat] = np.repeat(layer_value[layer[n_idx]], count)
 
 
 class GridSensor:

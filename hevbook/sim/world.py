@@ -61,21 +61,39 @@ class PhysicsWorld:
         self.space.gravity = (0.0, 0.0)
         self.floor = self.space.static_body
         self.events: list[tuple[str, pymunk.Shape, pymunk.Shape]] = []
+        self.steps = 0  # physics steps taken
+        self.layout_version = 0  # bumped whenever a body is added or removed
+        self._batch_key = None
+        self._rows_cache: dict = {}
         self._buffer = pymunk.batch.Buffer()
         self._pose_fields = (pymunk.batch.BodyFields.BODY_ID | pymunk.batch.BodyFields.ANGLE
                              | pymunk.batch.BodyFields.POSITION)
 
     def body_poses(self, ids: np.ndarray) -> np.ndarray:
-        """``(len(ids), 3)`` poses ``(x, y, angle)`` of the bodies with these ``Body.id``s, read
-        in one batch call (much cheaper than a property read per body)."""
-        buf = self._buffer
-        buf.clear()
-        pymunk.batch.get_space_bodies(self.space, self._pose_fields, buf)
-        all_ids = np.frombuffer(buf.int_buf(), dtype=np.int64)
-        data = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 3)
-        order = np.argsort(all_ids)
-        rows = order[np.searchsorted(all_ids, ids, sorter=order)]
-        return data[rows][:, [1, 2, 0]]
+        """``(len(ids), 3)`` poses ``(x, y, angle)`` of the bodies with these ``Body.id``s.
+
+        All bodies are read in one batch call (much cheaper than a property read per body),
+        once per physics step and layout; the rows of a set of ids are remembered while no body
+        is added or removed.
+        """
+        if self._batch_key != (self.steps, self.layout_version):
+            buf = self._buffer
+            buf.clear()
+            pymunk.batch.get_space_bodies(self.space, self._pose_fields, buf)
+            self._batch_ids = np.frombuffer(buf.int_buf(), dtype=np.int64).copy()
+            self._batch_data = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 3)
+            self._batch_data = self._batch_data[:, [1, 2, 0]]  # angle, x, y -> x, y, angle
+            self._batch_key = (self.steps, self.layout_version)
+        key = (ids.tobytes(), self.layout_version)
+        rows = self._rows_cache.get(key)
+        if rows is None:
+            order = np.argsort(self._batch_ids)
+            rows = order[np.searchsorted(self._batch_ids, ids, sorter=order)]
+            if not np.array_equal(self._batch_ids[rows], ids):
+                missing = sorted(set(ids.tolist()) - set(self._batch_ids.tolist()))
+                raise ValueError(f"bodies {missing} are not in the space")
+            self._rows_cache = {key: rows}  # one layout at a time
+        return self._batch_data[rows]
 
     # -- contact events ---------------------------------------------------------------------
     def record_contacts(self, kind: str, type_a: int, type_b: int, solid: bool = True) -> None:
@@ -154,6 +172,7 @@ class PhysicsWorld:
         spin = pymunk.GearJoint(self.floor, body, 0.0, 1.0)
         spin.max_bias = 0.0
         spin.max_force = friction_torque
+        self.layout_version += 1
         self.space.add(body, shape, slide, spin)
         return body
 
@@ -185,6 +204,7 @@ class PhysicsWorld:
         drive = pymunk.PivotJoint(control, body, (0.0, 0.0), (0.0, 0.0))
         drive.max_bias = 0.0
         drive.max_force = push_force
+        self.layout_version += 1
         self.space.add(body, shape, control, drive)
         return body, control
 
@@ -194,6 +214,7 @@ class PhysicsWorld:
         body.position = tuple(position)
         shape = pymunk.Poly.create_box(body, (size, size))
         shape.collision_type = collision_type
+        self.layout_version += 1
         self.space.add(body, shape)
         return body
 
@@ -205,12 +226,14 @@ class PhysicsWorld:
         in_space = set(self.space.constraints)
         items = list(body.shapes) + [c for c in body.constraints if c in in_space]
         self.space.remove(*items, body)
+        self.layout_version += 1
 
     def step(self, substeps: int = SUBSTEPS, dt: float = PHYSICS_DT) -> None:
         """Advance the physics by ``substeps`` steps of ``dt`` seconds."""
         step = self.space.step
         for _ in range(substeps):
             step(dt)
+        self.steps += substeps
 
 
 def rotation(k_quarter_turns: int) -> np.ndarray:
