@@ -53,21 +53,22 @@ def test_same_seed_same_episode(name):
 
 
 @pytest.mark.parametrize("name", ENVS)
-def test_random_soak_keeps_bodies_inside_and_observations_finite(name):
-    steps = hevbook.get_profile().soak_steps if hevbook.get_profile().name != "book" else 3000
-    env = hevbook.make_env(name, frame="world")
+@pytest.mark.parametrize("frame", FRAMES)
+def test_random_soak_keeps_bodies_inside_and_observations_finite(name, frame):
+    """Random actions for the profile's ``soak_steps`` (20,000 with HEVBOOK_PROFILE=paper)."""
+    steps = hevbook.get_profile().soak_steps
+    env = hevbook.make_env(name, frame=frame)
     obs, _ = env.reset(seed=0)
     policy = RandomPolicy(0)
-    bound = max(env.state_sensor.shape) * env.state_sensor.cell_size / 2
     for t in range(steps):
         if not env.agents:
             obs, _ = env.reset(seed=t)
         obs, rewards, *_ = env.step(policy(env, obs))
         for o in obs.values():
             assert np.isfinite(o).all() and o.min() >= 0.0 and o.max() <= 1.0
-        if t % 50 == 0:
-            for body in (b for b in env._world.space.bodies if b.shapes):  # not control bodies
-                assert np.abs(np.array(body.position)).max() < bound, (name, t, body.position)
+        if t % 10 == 0:  # every body with a shape (not the agents' control bodies) is inside
+            centers = np.array([b.position for b in env._world.space.bodies if b.shapes])
+            assert env.inside_arena(centers).all(), (name, t, centers[~env.inside_arena(centers)])
         assert all(np.isfinite(r) for r in rewards.values())
 
 

@@ -29,7 +29,12 @@ def _polygons_overlap(p, q):
 
 
 @pytest.mark.parametrize("frame", hevbook.FRAMES)
-def test_cells_are_set_exactly_where_a_footprint_covers_part_of_them(frame):
+@pytest.mark.parametrize("windows", [False, True])
+def test_cells_are_set_exactly_where_a_footprint_covers_part_of_them(frame, windows, monkeypatch):
+    """Brute-force separating-axis test per cell against the sensor, over the whole grid or
+    with the windows of rows that the rasteriser uses for small footprints in large scenes."""
+    from hevbook.sensors import grid as grid_module
+    monkeypatch.setattr(grid_module, "_WINDOW_MIN_WORK", 0 if windows else 10**9)
     rng = np.random.default_rng(1)
     kinds = ("b", "d")
     sensor = GridSensor(frame, (12, 10), 0.7, [Channel("b", {"b": 1.0}), Channel("d", {"d": 1.0})],

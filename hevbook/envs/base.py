@@ -433,6 +433,12 @@ class ArenaEnv(ParallelEnv):
                                                 observers=[reference_agent],
                                                 static=self._static)[0]
 
+    def inside_arena(self, points) -> np.ndarray:
+        """Whether world points ``(..., 2)`` lie inside the arena's inner walls (square arenas
+        of side ``2 * self.half``; the stadium overrides this)."""
+        p = np.asarray(points, dtype=np.float64)
+        return (np.abs(p) <= self.half + 1e-9).all(axis=-1)
+
     # -- rendering --------------------------------------------------------------------------
     def render(self):
         """A top-down RGB image of the arena (``render_mode="rgb_array"``), else ``None``."""

@@ -278,6 +278,11 @@ class PlanarConstructionEnv(ArenaEnv):
             raise ValueError(f"option min_pucks={o['min_pucks']!r} is larger than "
                              f"max_pucks={o['max_pucks']!r}; allowed: min_pucks <= max_pucks")
 
+    def inside_arena(self, points) -> np.ndarray:
+        """Whether world points ``(..., 2)`` lie inside the stadium (its wall polygon bulges
+        at most 0.1 beyond the ideal curve)."""
+        return stadium_signed_distance(points) <= 0.1 + 1e-9
+
     def _configure(self):
         o = self.options
         self.n_agents = o["n_agents"]
