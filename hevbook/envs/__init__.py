@@ -3,20 +3,15 @@
 from __future__ import annotations
 
 from .base import EGO_ACTIONS, ArenaEnv, EpisodeOver
+from .dungeon_escape import DungeonEscapeEnv
+from .planar_construction import PlanarConstructionEnv
 from .push_block import PushBlockEnv
 
-ENVS: dict[str, type[ArenaEnv]] = {"push_block": PushBlockEnv}
-
-try:  # the other envs register themselves as they are added
-    from .dungeon_escape import DungeonEscapeEnv
-    ENVS["dungeon_escape"] = DungeonEscapeEnv
-except ImportError:  # pragma: no cover
-    pass
-try:
-    from .planar_construction import PlanarConstructionEnv
-    ENVS["planar_construction"] = PlanarConstructionEnv
-except ImportError:  # pragma: no cover
-    pass
+ENVS: dict[str, type[ArenaEnv]] = {
+    "push_block": PushBlockEnv,
+    "dungeon_escape": DungeonEscapeEnv,
+    "planar_construction": PlanarConstructionEnv,
+}
 
 
 def make_env(name: str, frame: str = "world", render_mode: str | None = None,
@@ -43,4 +38,5 @@ def make_env(name: str, frame: str = "world", render_mode: str | None = None,
     return ENVS[name](frame=frame, render_mode=render_mode, preset=preset, **options)
 
 
-__all__ = ["ArenaEnv", "EGO_ACTIONS", "ENVS", "EpisodeOver", "make_env"]
+__all__ = ["ArenaEnv", "DungeonEscapeEnv", "EGO_ACTIONS", "ENVS", "EpisodeOver",
+           "PlanarConstructionEnv", "PushBlockEnv", "make_env"]
