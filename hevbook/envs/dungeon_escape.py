@@ -66,7 +66,7 @@ import numpy as np
 
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import (CT_AGENT, CT_DOOR, CT_DRAGON, CT_KEY, CT_OBSTACLE, CT_PORTAL,
-                         PHYSICS_DT, SUBSTEPS, rotation)
+                         PHYSICS_DT, SUBSTEPS, rotated_box, rotation, square_walls)
 from .base import ArenaEnv, Option, int_in, is_bool
 
 ARENA_SIZE = 25.0  # side of the square arena, as Push Block (REFERENCE.md section 4)
@@ -164,12 +164,9 @@ class DungeonEscapeEnv(ArenaEnv):
         self.dragon_speed = float(rng.uniform(*o["dragon_speed"]))
 
         def place(center, size):  # an axis-aligned box of the canonical layout, rotated
-            return tuple(rot @ np.array(center)), (size[::-1] if k % 2 else tuple(size))
+            return rotated_box(center, size, k)
 
-        self.walls = [place(c, wh) for c, wh in (
-            ((0.0, half + t / 2), (2 * half + 2 * t, t)),
-            ((0.0, -half - t / 2), (2 * half + 2 * t, t)),
-            ((half + t / 2, 0.0), (t, 2 * half)), ((-half - t / 2, 0.0), (t, 2 * half)))]
+        self.walls = [place(c, wh) for c, wh in square_walls(half, t)]
         for c, wh in self.walls:
             world.add_static_box(c, wh)
         self.door = place(DOOR_CENTER, DOOR_SIZE)

@@ -40,7 +40,7 @@ import math
 import numpy as np
 
 from ..sensors.grid import Channel, Footprints
-from ..sim.world import CT_BLOCK, CT_GOAL, SUBSTEPS, rotation
+from ..sim.world import CT_BLOCK, CT_GOAL, SUBSTEPS, rotated_box, rotation, square_walls
 from .base import ArenaEnv, Option, float_in, int_in, is_bool
 
 ARENA_SIZE = 25.0  # side of the square arena (REFERENCE.md section 3)
@@ -133,21 +133,11 @@ class PushBlockEnv(ArenaEnv):
         self.goal_normal = rot @ np.array([0.0, -1.0])  # points from the arena into the goal
         # Walls and goal strip in the canonical layout (goal south), then rotated.
         t = WALL_THICKNESS
-        canonical = [((0.0, half + t / 2), (2 * half + 2 * t, t)),
-                     ((0.0, -half - t / 2), (2 * half + 2 * t, t)),
-                     ((half + t / 2, 0.0), (t, 2 * half)),
-                     ((-half - t / 2, 0.0), (t, 2 * half))]
-        self.walls = []
-        for c, (w, h) in canonical:
-            c = rot @ np.array(c)
-            if self.quarter_turns % 2:
-                w, h = h, w
-            world.add_static_box(c, (w, h))
-            self.walls.append((tuple(c), (w, h)))
-        goal_c = rot @ np.array([0.0, -half + depth / 2])
-        goal_wh = (2 * half, depth) if self.quarter_turns % 2 == 0 else (depth, 2 * half)
-        world.add_static_box(goal_c, goal_wh, collision_type=CT_GOAL, sensor=True)
-        self.goal = (tuple(goal_c), goal_wh)
+        self.walls = [rotated_box(c, wh, self.quarter_turns) for c, wh in square_walls(half, t)]
+        for c, wh in self.walls:
+            world.add_static_box(c, wh)
+        self.goal = rotated_box((0.0, -half + depth / 2), (2 * half, depth), self.quarter_turns)
+        world.add_static_box(*self.goal, collision_type=CT_GOAL, sensor=True)
         world.record_contacts("block_in_goal", CT_BLOCK, CT_GOAL, solid=False)
         # Spawn blocks (largest first, they are the hardest to place) and agents.
         sizes = [k for k in BLOCK_SIZES[::-1] for _ in range(o["block_counts"][k - 1])]

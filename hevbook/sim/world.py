@@ -241,3 +241,19 @@ def rotation(k_quarter_turns: int) -> np.ndarray:
     k = k_quarter_turns % 4
     c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][k]
     return np.array([[c, -s], [s, c]], dtype=np.float64)
+
+
+def rotated_box(center, size, quarter_turns: int) -> tuple[tuple, tuple]:
+    """An axis-aligned box ``(center, (w, h))`` of a canonical layout, turned by ``k`` quarter
+    turns about the origin (it stays axis-aligned)."""
+    c = rotation(quarter_turns) @ np.asarray(center, dtype=np.float64)
+    w, h = size
+    return (float(c[0]), float(c[1])), ((h, w) if quarter_turns % 2 else (w, h))
+
+
+def square_walls(half: float, thickness: float) -> list[tuple[tuple, tuple]]:
+    """The four walls ``(center, (w, h))`` just outside a square arena ``[-half, half]^2``."""
+    t = thickness
+    return [((0.0, half + t / 2), (2 * half + 2 * t, t)),
+            ((0.0, -half - t / 2), (2 * half + 2 * t, t)),
+            ((half + t / 2, 0.0), (t, 2 * half)), ((-half - t / 2, 0.0), (t, 2 * half))]
