@@ -24,6 +24,35 @@ def _cmd_envs(args) -> int:
     return 0
 
 
+def _cmd_baselines(args) -> int:
+    import numpy as np
+
+    import hevbook
+    from .envs.heuristics import heuristic_policy
+    from .envs.rollout import RandomPolicy, run_episode
+
+    if args.episodes < 1:
+        print(f"hevbook baselines: --episodes must be positive, got {args.episodes}",
+              file=sys.stderr)
+        return 2
+    print(f"{'env':<20} {'frame':<12} {'policy':<10} {'return':>14} {'success':>8} "
+          f"{'length':>8}   ({args.episodes} episodes, seeds {args.seed}..)")
+    for name in args.env or hevbook.ENV_NAMES:
+        for frame in args.frame or hevbook.FRAMES:
+            env = hevbook.make_env(name, frame=frame)
+            for label in ("random", "heuristic"):
+                results = []
+                for k in range(args.episodes):
+                    seed = args.seed + k
+                    policy = RandomPolicy(seed) if label == "random" else heuristic_policy(name)
+                    results.append(run_episode(env, policy, seed=seed))
+                ret = np.array([r.episode_return for r in results])
+                print(f"{name:<20} {frame:<12} {label:<10} {ret.mean():7.2f} +- {ret.std():4.2f} "
+                      f"{np.mean([r.success for r in results]):8.2f} "
+                      f"{np.mean([r.length for r in results]):8.1f}", flush=True)
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from . import bench
     from .profiles import get_profile
@@ -62,6 +91,17 @@ def build_parser() -> argparse.ArgumentParser:
                        description="List every environment with its spaces, options and presets."
                        "  Example: hevbook envs")
     p.set_defaults(func=_cmd_envs)
+    p = sub.add_parser("baselines", help="returns of random and scripted teams per env and frame",
+                       description="Play random and scripted (heuristic) teams on fixed seeds "
+                       "and print mean return, success rate and episode length.  Example: "
+                       "hevbook baselines --episodes 20 --frame world")
+    p.add_argument("--episodes", type=int, default=10, help="episodes per policy (default 10)")
+    p.add_argument("--seed", type=int, default=1000, help="first episode seed (default 1000)")
+    p.add_argument("--env", action="append", choices=list(hevbook.ENV_NAMES),
+                   help="only this env (repeatable)")
+    p.add_argument("--frame", action="append", choices=list(hevbook.FRAMES),
+                   help="only this frame (repeatable)")
+    p.set_defaults(func=_cmd_baselines)
     p = sub.add_parser("bench", help="run a benchmark (envs)",
                        description="Measure throughput beside a peer in the same run.  Example: "
                        "hevbook bench envs --steps 2000 --json bench-envs.json")

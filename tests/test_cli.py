@@ -1,0 +1,54 @@
+"""The hevbook command: envs, bench envs, baselines, and clear errors for bad input."""
+
+import json
+
+import pytest
+
+import hevbook
+from hevbook.cli import main
+
+
+def test_version_and_help(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0 and hevbook.__version__ in capsys.readouterr().out
+    assert main([]) == 0 and "envs" in capsys.readouterr().out
+
+
+def test_envs_lists_every_env_frame_and_option(capsys):
+    assert main(["envs"]) == 0
+    out = capsys.readouterr().out
+    for name in hevbook.ENV_NAMES:
+        assert name in out
+    assert "MultiDiscrete([3 3])" in out and "Discrete(7)" in out and "max_steps=" in out
+
+
+def test_bench_envs_writes_rates_beside_the_peer(tmp_path, capsys):
+    path = tmp_path / "bench.json"
+    assert main(["bench", "envs", "--steps", "30", "--repeats", "1", "--env", "push_block",
+                 "--frame", "world", "--json", str(path)]) == 0
+    result = json.loads(path.read_text())
+    (row,) = result["rows"]
+    assert row["env"] == "push_block" and row["frame"] == "world" and row["steps_per_s"] > 0
+    assert result["machine"]["cores"] >= 1 and "date" in result["machine"]
+    if result["peer"] is not None:
+        assert row["ratio"] == pytest.approx(row["steps_per_s"] / result["peer"]["steps_per_s"])
+    assert "push_block" in capsys.readouterr().out
+
+
+def test_baselines_prints_random_and_heuristic(capsys):
+    assert main(["baselines", "--episodes", "1", "--env", "dungeon_escape", "--frame",
+                 "world"]) == 0
+    out = capsys.readouterr().out
+    assert "random" in out and "heuristic" in out
+
+
+def test_bad_input_exits_2_with_the_value(capsys):
+    assert main(["bench", "renderer"]) == 2
+    assert "unknown benchmark 'renderer'; allowed: ['envs']" in capsys.readouterr().err
+    assert main(["bench", "envs", "--steps", "0"]) == 2
+    assert "--steps must be positive, got 0" in capsys.readouterr().err
+    assert main(["baselines", "--episodes", "0"]) == 2
+    with pytest.raises(SystemExit) as stop:
+        main(["bench", "envs", "--env", "pushblock"])
+    assert stop.value.code == 2 and "invalid choice: 'pushblock'" in capsys.readouterr().err
