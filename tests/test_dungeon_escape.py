@@ -165,10 +165,12 @@ def test_sacrifice_leaves_a_tombstone_and_the_key():
     assert np.isclose(o[names.index("wall")], 0.5).any()
     gt = env.ground_truth()
     assert gt[0].max() == 0.0 and gt[1].max() == 1.0
-    # agent_0 never comes back
+    # agent_0 never comes back, and an action for it is refused
     for _ in range(20):
         obs, *_ = env.step(idle(env))
         assert "agent_0" not in env.agents and "agent_0" not in obs
+    with pytest.raises(ValueError, match=r"actions for removed or finished agents \['agent_0'\]"):
+        env.step({**idle(env), "agent_0": np.array([0, 0])})
 
 
 def test_two_agents_at_the_dragon_at_once_lose_only_one():
