@@ -256,18 +256,20 @@ class ArenaEnv(ParallelEnv):
         group_reward, events, removed, terminated = self._resolve_events()
         group_reward += self.time_penalty_per_step
         truncated = (not terminated) and self.num_steps >= self.max_steps
-        # 4. observe the agents still alive, then end what must end
-        for i in removed:
-            self._alive[i] = False
-        self.agents = [a for a in live_before if self._alive[self.agent_name_mapping[a]]]
-        obs_agents = live_before  # removed agents get a final observation too
-        obs = self._observe(obs_agents)
-        rewards = {a: float(group_reward) for a in live_before}
-        terminations = {a: bool(terminated or not self._alive[self.agent_name_mapping[a]])
-                        for a in live_before}
-        truncations = {a: bool(truncated) for a in live_before}
-        infos = {a: {"group_reward": float(group_reward), "events": list(events)}
-                 for a in live_before}
+        # 4. observe (removed agents get a final observation too), reward, end what must end
+        if removed:
+            for i in removed:
+                self._alive[i] = False
+            self.agents = [a for a in live_before if self._alive[self.agent_name_mapping[a]]]
+            terminations = {a: bool(terminated or not self._alive[self.agent_name_mapping[a]])
+                            for a in live_before}
+        else:
+            terminations = dict.fromkeys(live_before, bool(terminated))
+        obs = self._observe(live_before)
+        group_reward = float(group_reward)
+        rewards = dict.fromkeys(live_before, group_reward)
+        truncations = dict.fromkeys(live_before, bool(truncated))
+        infos = {a: {"group_reward": group_reward, "events": list(events)} for a in live_before}
         if terminated or truncated or not self.agents:
             self.agents = []
             self._ended = True
