@@ -46,6 +46,22 @@ def _steps_per_second(make, steps: int, repeats: int, seed: int = 0) -> float:
     return best
 
 
+def source_commit() -> str | None:
+    """The git commit of the hevbook checkout this runs from (``+dirty`` with local changes),
+    or ``None`` outside a git checkout."""
+    import subprocess
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=here, capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return commit + ("+dirty" if dirty.strip() else "")
+
+
 def machine_info() -> dict:
     """The machine a benchmark ran on: CPU model, cores, threads, versions, date."""
     cpu = platform.processor() or platform.machine()

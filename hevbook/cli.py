@@ -67,6 +67,8 @@ def _cmd_bench(args) -> int:
         return 2
     result = bench.bench_envs(steps=steps, repeats=args.repeats, envs=args.env,
                               frames=args.frame)
+    result["command"] = "hevbook " + " ".join(args.argv)
+    result["commit"] = bench.source_commit()
     if args.json:
         bench.write_json(result, args.json)
     rows = result["rows"]
@@ -120,7 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    args.argv = argv
     if args.verb is None:
         parser.print_help()
         return 0
