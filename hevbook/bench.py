@@ -101,13 +101,20 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
     try:
         from mpe2 import simple_spread_v3
     except ImportError:
-        peer = None
-    else:
-        rate = _steps_per_second(
-            lambda: simple_spread_v3.parallel_env(N=3, max_cycles=25), steps, repeats)
-        peer = {"name": "mpe2 simple_spread_v3 (N=3)", "steps_per_s": rate}
+        simple_spread_v3 = None
+
+    def measure_peer():
+        return _steps_per_second(lambda: simple_spread_v3.parallel_env(N=3, max_cycles=25),
+                                 steps, repeats)
+
+    peer = None
+    if simple_spread_v3 is not None:
+        # measured before and after the envs; the faster figure is kept (the conservative
+        # ratio on a machine whose load changes during the run)
+        peer = {"name": "mpe2 simple_spread_v3 (N=3)", "steps_per_s_runs": [measure_peer()]}
         if progress:
-            print(f"{'mpe2 simple_spread':<22} {'':<12} {rate:>10.0f} steps/s", flush=True)
+            print(f"{'mpe2 simple_spread':<22} {'':<12} {peer['steps_per_s_runs'][0]:>10.0f} "
+                  f"steps/s", flush=True)
     rows = []
     for name in envs:
         for frame in frames:
@@ -115,14 +122,22 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
             rate = _steps_per_second(lambda: hevbook.make_env(name, frame=frame, **options),
                                      steps, repeats)
             n_agents = hevbook.make_env(name).n_agents
-            row = {"env": name, "frame": frame, "agents": n_agents, "options": options,
-                   "steps_per_s": rate,
-                   "ratio": rate / peer["steps_per_s"] if peer else None,
-                   "target": ENV_TARGETS.get(name)}
-            rows.append(row)
+            rows.append({"env": name, "frame": frame, "agents": n_agents, "options": options,
+                         "steps_per_s": rate, "target": ENV_TARGETS.get(name)})
             if progress:
-                ratio = f"{row['ratio']:.2f}x mpe2 (target {row['target']}x)" if peer else ""
-                print(f"{name:<22} {frame:<12} {rate:>10.0f} steps/s  {ratio}", flush=True)
+                print(f"{name:<22} {frame:<12} {rate:>10.0f} steps/s", flush=True)
+    if peer is not None:
+        peer["steps_per_s_runs"].append(measure_peer())
+        peer["steps_per_s"] = max(peer["steps_per_s_runs"])
+    for row in rows:
+        row["ratio"] = row["steps_per_s"] / peer["steps_per_s"] if peer else None
+    if progress and peer is not None:
+        runs = ", ".join(f"{r:.0f}" for r in peer["steps_per_s_runs"])
+        print(f"\nmpe2 simple_spread: {peer['steps_per_s']:.0f} steps/s (best of {runs})")
+        for row in rows:
+            flag = "ok" if row["ratio"] >= row["target"] else "below target"
+            print(f"{row['env']:<22} {row['frame']:<12} {row['steps_per_s']:>10.0f} steps/s  "
+                  f"{row['ratio']:.2f}x mpe2 (target {row['target']}x: {flag})", flush=True)
     return {"benchmark": "envs", "steps": steps, "repeats": repeats, "machine": machine_info(),
             "peer": peer, "rows": rows}
 
