@@ -11,21 +11,23 @@ from __future__ import annotations
 
 from .dungeon_escape import dungeon_escape_heuristic
 from .planar_construction import planar_construction_heuristic
-from .push_block import push_block_heuristic
+from .push_block import PushBlockHeuristic
 
+#: env name -> a factory of its team policy (a class for policies that keep a memory).
 HEURISTICS = {
-    "push_block": push_block_heuristic,
-    "dungeon_escape": dungeon_escape_heuristic,
-    "planar_construction": planar_construction_heuristic,
+    "push_block": PushBlockHeuristic,
+    "dungeon_escape": lambda: dungeon_escape_heuristic,
+    "planar_construction": lambda: planar_construction_heuristic,
 }
 
 
 def heuristic_policy(name: str):
-    """The scripted team policy of env ``name``, as ``policy(env, observations) -> actions``.
+    """A new scripted team policy of env ``name``, as ``policy(env, observations) -> actions``
+    (use one per env: some remember the episode so far).
 
     Raises:
         ValueError: for an env without a heuristic.
     """
     if name not in HEURISTICS:
         raise ValueError(f"no heuristic for env {name!r}; allowed: {sorted(HEURISTICS)}")
-    return HEURISTICS[name]
+    return HEURISTICS[name]()

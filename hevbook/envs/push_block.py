@@ -224,51 +224,124 @@ class PushBlockEnv(ArenaEnv):
         return self.num_steps * SUBSTEPS
 
 
-def push_block_heuristic(env, observations=None) -> dict:
+class PushBlockHeuristic:
     """The whole team pushes the block nearest the goal into the goal, one block at a time.
 
     Each agent takes a slot behind the block (the side away from the goal), spread across the
     block's width; it walks around the block when it is on the wrong side, and pushes along the
-    goal's normal once in its slot, steering back towards the block's centre line.
+    goal's normal once in its slot, steering back towards the block's centre line. Two memories
+    get the team out of jams: a block that has not moved towards the goal for
+    ``PATIENCE`` decisions is set aside for ``SET_ASIDE`` decisions (another block is taken),
+    and an agent that has hardly moved for ``STUCK_STEPS`` decisions walks in a random
+    direction for ``WIGGLE_STEPS`` decisions (longer in the ego frames, where turning takes
+    several decisions). The randomness comes from the episode's step
+    count, so an episode with a given seed plays the same way every time.
+
+    Use one instance per env; it notices a new episode by the env's step count.
     """
-    blocks = env.block_states()
-    if not blocks:
-        return {a: env.action_toward(a, (0.0, 0.0)) for a in env.agents}
-    n = env.goal_normal  # from the arena into the goal
-    t = np.array([-n[1], n[0]])
-    # the block nearest the goal: nothing stands between it and the goal
-    pos, _, size = max(blocks, key=lambda b: float(b[0] @ n) + b[2] / 2)
-    half = size / 2
-    reach = half * np.sqrt(2.0)  # the block's corners may point anywhere
-    k = len(env.agents)
-    poses = env.agent_poses()
-    actions = {}
-    for rank, agent in enumerate(env.agents):
-        p = poses[env.agent_name_mapping[agent], :2]
+
+    #: (world, ego) frames: ego agents stand still while they turn, so they get longer
+    PATIENCE = (40, 120)
+    SET_ASIDE = (80, 80)
+    STUCK_STEPS = (12, 24)
+    WIGGLE_STEPS = (4, 10)
+
+    def __init__(self):
+        self._last_step = None
+
+    def _new_episode(self, env):
+        ego = env.frame != "world"
+        self._stuck_steps, self._wiggle_steps = self.STUCK_STEPS[ego], self.WIGGLE_STEPS[ego]
+        self._patience, self._set_aside_steps = self.PATIENCE[ego], self.SET_ASIDE[ego]
+        self._set_aside: dict[int, int] = {}  # block body id -> step until which it is skipped
+        self._target = None  # (body id, best progress along the goal normal, step of it)
+        self._trail = {a: [] for a in env.possible_agents}
+        self._wiggle: dict[str, tuple[int, np.ndarray]] = {}
+
+    def __call__(self, env, observations=None) -> dict:
+        step = env.num_steps
+        if self._last_step is None or step <= self._last_step:
+            self._new_episode(env)
+        self._last_step = step
+        blocks = [(body.id, np.array(body.position), size)
+                  for body, size in env.blocks.values()]
+        if not blocks:
+            return {a: env.action_toward(a, (0.0, 0.0)) for a in env.agents}
+        n = env.goal_normal  # from the arena into the goal
+        t = np.array([-n[1], n[0]])
+        target = self._choose(blocks, n, step)
+        _, pos, size = target
+        half = size / 2
+        reach = half * np.sqrt(2.0)  # the block's corners may point anywhere
+        k = len(env.agents)
+        poses = env.agent_poses()
+        rng = np.random.default_rng(step)
+        actions = {}
+        for rank, agent in enumerate(env.agents):
+            p = poses[env.agent_name_mapping[agent], :2]
+            direction = self._unstick(agent, p, step, rng)
+            if direction is None:
+                direction = self._direction(p, pos, half, reach, n, t, rank, k, blocks)
+            actions[agent] = env.action_toward(agent, direction)
+        return actions
+
+    def _choose(self, blocks, n, step):
+        """The block nearest the goal among those not set aside; set the target aside when it
+        has made no progress for the patience of this frame."""
+        free = [b for b in blocks if self._set_aside.get(b[0], -1) < step] or blocks
+        best = max(free, key=lambda b: float(b[1] @ n) + b[2] / 2)
+        progress = float(best[1] @ n)
+        if self._target is None or self._target[0] != best[0]:
+            self._target = (best[0], progress, step)
+        elif progress > self._target[1] + 0.3:
+            self._target = (best[0], progress, step)
+        elif step - self._target[2] > self._patience and len(free) > 1:
+            self._set_aside[best[0]] = step + self._set_aside_steps
+            self._target = None
+            return self._choose(blocks, n, step)
+        return best
+
+    def _unstick(self, agent, p, step, rng):
+        """A random direction while the agent wiggles out of a jam, else ``None``."""
+        trail = self._trail[agent]
+        trail.append(p.copy())
+        del trail[:-self._stuck_steps]
+        if agent in self._wiggle:
+            until, direction = self._wiggle[agent]
+            if step < until:
+                return direction
+            del self._wiggle[agent]
+            trail.clear()
+        elif len(trail) == self._stuck_steps and np.linalg.norm(trail[-1] - trail[0]) < 0.3:
+            angle = rng.uniform(0, 2 * np.pi)
+            direction = np.array([np.cos(angle), np.sin(angle)])
+            self._wiggle[agent] = (step + self._wiggle_steps, direction)
+            return direction
+        return None
+
+    @staticmethod
+    def _direction(p, pos, half, reach, n, t, rank, k, blocks):
         rel = p - pos
         along, across = float(rel @ n), float(rel @ t)
         slot = (rank - (k - 1) / 2) * min(0.9, half / max(k - 1, 1) + 0.2)
         if along < -0.9 * half and abs(across - slot) < 0.5:
             # in the slot: push towards the goal, correcting the drift across
-            direction = n - 0.8 * (across - slot) * t
-        elif along > -(reach + 0.4) and abs(across) < reach + 1.0:
+            return n - 0.8 * (across - slot) * t
+        if along > -(reach + 0.4) and abs(across) < reach + 1.0:
             # beside or in front of the block: step out sideways, then back behind it
             side = 1.0 if across >= 0.0 else -1.0
             out = 1.0 if abs(across) < reach + 0.8 else 0.0
-            direction = out * side * t - n
-        else:
-            approach = pos - (reach + 0.8) * n + slot * t
-            direction = approach - p
-            direction = direction / (np.linalg.norm(direction) + 1e-9)
-            direction = direction + _repulsion(p, blocks, pos)
-        actions[agent] = env.action_toward(agent, direction)
-    return actions
+            return out * side * t - n
+        approach = pos - (reach + 0.8) * n + slot * t
+        direction = approach - p
+        direction = direction / (np.linalg.norm(direction) + 1e-9)
+        return direction + _repulsion(p, blocks, pos)
 
 
 def _repulsion(p, blocks, target_pos, reach=1.6):
     """A push away from the blocks other than the target, for walking around them."""
     out = np.zeros(2)
-    for q, _, size in blocks:
+    for _, q, size in blocks:
         if q is target_pos:
             continue
         d = p - q
