@@ -83,6 +83,18 @@ def test_state_and_ground_truth_shapes(name):
         assert gt.max() == 1.0  # some class is visible in every frame
 
 
+@pytest.mark.parametrize("name", ENVS)
+def test_success_is_set_exactly_when_the_scripted_team_finishes(name):
+    from hevbook.envs.heuristics import heuristic_policy
+    from hevbook.envs.rollout import run_episode
+    env = hevbook.make_env(name)
+    results = [run_episode(env, heuristic_policy(name), seed=s) for s in range(3)]
+    for r in results:
+        finished = r.terminated and r.episode_return > 0
+        assert r.success == finished, (name, r.success, r.terminated, r.episode_return)
+    assert any(r.success for r in results), name
+
+
 def test_unknown_names_are_refused_with_what_is_allowed():
     with pytest.raises(ValueError, match=r"unknown env 'pushblock'; allowed: \['dungeon"):
         hevbook.make_env("pushblock")

@@ -292,11 +292,11 @@ class DungeonEscapeEnv(ArenaEnv):
                 # (Shape.shapes_collide fails an assertion on shapes apart in pymunk 7.)
                 if any(q.shape is self._door_shape
                        for q in self._world.space.shape_query(agent_shape)):
-                    reward, terminated = reward + 1.0, True
+                    reward, terminated, self.success = reward + 1.0, True, True
                     events.append("escaped")
             elif kind == "door":
                 if self._key_carrier == i:
-                    reward, terminated = reward + 1.0, True
+                    reward, terminated, self.success = reward + 1.0, True, True
                     events.append("escaped")
             elif kind == "portal":
                 self._remove_agent(i)
