@@ -18,8 +18,9 @@ section 6), which is decided exactly with the separating-axis test of the square
 box (or the clamped distance to the disc). The test is convex, so within one grid row the covered
 cells form one interval whose ends have a closed form: the rasteriser computes, for every
 (pose, footprint, row), that interval with numpy and writes the covered cells in one fancy
-assignment. No Python loop runs over cells, rows or footprints, and all agents' grids are drawn
-in one call.
+assignment; in large scenes, small footprints are computed over a window of rows around them
+only. No Python loop runs over cells, rows or footprints, and all agents' grids are drawn in one
+call.
 
 Channels map kinds to values, for example ``Channel("block", {"block1": 1/3, "block2": 2/3,
 "block3": 1.0})``; where footprints of one channel overlap, the largest value wins. Agents are
@@ -35,7 +36,10 @@ import numpy as np
 
 FRAMES = ("world", "ego", "ego_forward")
 AGENT_CHANNELS = ("self", "allies", "agent")
-_EPS = 1e-9
+#: footprints whose half extent along the rows is below this many cells get a window of rows
+_WINDOW_MAX_EXTENT = 6.0
+#: windows are used only where whole-grid interval arrays would hold at least this many rows
+_WINDOW_MIN_WORK = 3000
 
 
 @dataclass(frozen=True)
@@ -223,15 +227,17 @@ def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int],
             half = footprints.box_half[keep] / cell_size
             a = th - (footprints.box_angle[keep] + np.pi / 2)
             cos_a, sin_a = np.cos(a), np.sin(a)
-            extent = half[:, 0] * np.abs(sin_a) + half[:, 1] * np.abs(cos_a)  # rows, half
         else:
             radius = footprints.disc_radius[keep] / cell_size
-            extent = np.broadcast_to(radius, u.shape)
-        # Only the rows a footprint can touch are computed: small footprints in a window of
-        # rows around them, large ones (long walls) over the whole grid.
-        small = extent.max(axis=0) < _WINDOW_MAX_EXTENT
-        groups = [(np.flatnonzero(small), True), (np.flatnonzero(~small), False)] \
-            if u.size * H > _WINDOW_MIN_WORK and small.any() else [(slice(None), False)]
+        groups = [(slice(None), False)]
+        if u.size * H > _WINDOW_MIN_WORK:
+            # Only the rows a footprint can touch are computed: small footprints in a window
+            # of rows around them, large ones (long walls) over the whole grid.
+            extent = (half[:, 0] * np.abs(sin_a) + half[:, 1] * np.abs(cos_a) if is_box
+                      else np.broadcast_to(radius, u.shape))  # half extent along the rows
+            small = extent.max(axis=0) < _WINDOW_MAX_EXTENT
+            if small.any():
+                groups = [(np.flatnonzero(small), True), (np.flatnonzero(~small), False)]
         for idx, windowed in groups:
             if not isinstance(idx, slice) and idx.size == 0:
                 continue
@@ -248,15 +254,9 @@ def rasterize(footprints: Footprints, poses: np.ndarray, shape: tuple[int, int],
                                       half[idx, 1], rows)
             else:
                 lo, hi = _disc_columns(ug, vg, radius[idx], rows)
-            _fill(flat_out, lo, hi, layer[idx], row_idx, n_layers, H, W,
-                  layer_value)
+            _fill(flat_out, lo, hi, layer[idx], row_idx, n_layers, H, W, layer_value)
     return out
 
-
-#: footprints whose half extent along the rows is below this many cells get a window of rows
-_WINDOW_MAX_EXTENT = 6.0
-#: window only when the whole-grid interval arrays would be at least this large
-_WINDOW_MIN_WORK = 3000
 
 
 def _fill(flat_out, lo, hi, layer, row_idx, n_layers, H, W, layer_value):
