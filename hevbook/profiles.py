@@ -37,6 +37,8 @@ class Profile:
         animation_steps: decisions shown in an episode animation.
         animation_stride: keep every n-th frame of an animation.
         bench_steps: env steps per measurement in ``hevbook bench envs``.
+        image_size: ``(width, height)`` of the agents' camera images (the paper's 480 x 224 in
+            ``paper``; the same 15:7 aspect, smaller, on a CPU).
     """
 
     name: str
@@ -45,15 +47,16 @@ class Profile:
     animation_steps: int
     animation_stride: int
     bench_steps: int
+    image_size: tuple[int, int]
 
 
 PROFILES: dict[str, Profile] = {
     "ci": Profile("ci", episodes=2, soak_steps=300, animation_steps=40, animation_stride=4,
-                  bench_steps=300),
-    "book": Profile("book", episodes=6, soak_steps=2_000, animation_steps=160, animation_stride=2,
-                    bench_steps=2_000),
+                  bench_steps=300, image_size=(120, 56)),
+    "book": Profile("book", episodes=10, soak_steps=2_000, animation_steps=160,
+                    animation_stride=2, bench_steps=2_000, image_size=(120, 56)),
     "paper": Profile("paper", episodes=100, soak_steps=20_000, animation_steps=400,
-                     animation_stride=1, bench_steps=10_000),
+                     animation_stride=1, bench_steps=10_000, image_size=(480, 224)),
 }
 
 

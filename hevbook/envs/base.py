@@ -78,6 +78,33 @@ def is_bool(x) -> str | None:
     return None if isinstance(x, (bool, np.bool_)) else "True or False"
 
 
+def _camera_yaws(x) -> str | None:
+    if (not isinstance(x, (tuple, list)) or not 1 <= len(x) <= 4
+            or any(isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))
+                   or not -180.0 <= float(v) <= 180.0 for v in x)):
+        return "a tuple of 1 to 4 yaw angles in degrees, each in [-180, 180] (left positive)"
+    return None
+
+
+def camera_options(yaws: tuple) -> dict[str, Option]:
+    """The options of an env's camera rig (REFERENCE.md section 7): every agent carries one
+    pinhole camera per yaw, mounted at ``camera_height`` with pitch 0 and the horizontal field
+    of view ``camera_hfov``. The renderer reads them from ``env.options``.
+
+    Args:
+        yaws: the default yaw of each camera relative to the agent's heading, degrees, left
+            positive.
+    """
+    return {
+        "camera_yaws": Option(tuple(yaws), _camera_yaws,
+                              "yaw of each agent camera from the heading, degrees, left positive"),
+        "camera_height": Option(1.35, float_in(0.2, 3.0), "height of the agent cameras"),
+        "camera_hfov": Option(66.0, float_in(20.0, 150.0),
+                              "horizontal field of view of the agent cameras, degrees "
+                              "(Raspberry Pi Camera Module 3)"),
+    }
+
+
 class EpisodeOver(RuntimeError):
     """Raised by ``step()`` when no agent is alive (the episode ended; call ``reset()``)."""
 
@@ -113,6 +140,8 @@ class ArenaEnv(ParallelEnv):
     AGENT_MASS = 10.0
     AGENT_SPEED = 5.0
     AGENT_PUSH = 250.0
+    #: height of each footprint kind for the cameras (0: painted on the floor)
+    KIND_HEIGHTS: dict[str, float] = {}
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / (SUBSTEPS * PHYSICS_DT))),
                 "is_parallelizable": True}
 

@@ -67,7 +67,7 @@ import numpy as np
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import (CT_AGENT, CT_DOOR, CT_DRAGON, CT_KEY, CT_OBSTACLE, CT_PORTAL,
                          PHYSICS_DT, SUBSTEPS, rotated_box, rotation, square_walls)
-from .base import ArenaEnv, Option, int_in, is_bool
+from .base import ArenaEnv, Option, camera_options, int_in, is_bool
 
 ARENA_SIZE = 25.0  # side of the square arena, as Push Block (REFERENCE.md section 4)
 WALL_THICKNESS = 1.0  # design: as Push Block
@@ -89,6 +89,10 @@ DRAGON_SPEED = (1.0, 7.0)  # u/s, U[lo, hi) each reset (REFERENCE.md section 4)
 DRAGON_PORTAL_REACH = 1.0
 KEY_SIZE = 0.6  # design: side of the key's footprint, smaller than an agent
 TOMBSTONE_SIZE = 1.0  # design: the removed agent's 1 x 1 footprint
+#: heights for the cameras (design): walls and the door above the 1.35 camera; the portal a
+#: standing frame; the key small and low; the dragon as high as it is wide
+KIND_HEIGHTS = {"wall": 1.5, "door": 2.0, "portal": 2.0, "pillar": 2.0, "tombstone": 0.8,
+                "key": 0.4, "dragon": 1.5, "agent": 1.0}
 AGENT_PUSH = 400.0  # N; as Push Block, so the agents are the same in both tasks
 SPAWN_HALF = ARENA_SIZE / 4  # spawn square 12.5 x 12.5 around the centre (REFERENCE.md section 4)
 SPAWN_CLEARANCE = 2.5  # half side of the 5 x 5 box that must be clear (REFERENCE.md section 4)
@@ -114,6 +118,8 @@ OPTIONS = {
     "max_steps": Option(600, int_in(1, 100_000), "decisions before truncation"),
     "rotate_arena": Option(True, is_bool, "turn the layout by a random multiple of 90 degrees "
                                           "at each reset"),
+    # two cameras per agent, yawed left and right (REFERENCE.md section 7)
+    **camera_options((33.0, -33.0)),
 }
 
 #: Named presets: easier versions of the same task for the training chapters.
@@ -145,6 +151,7 @@ class DungeonEscapeEnv(ArenaEnv):
     AGENT_MASS = 10.0
     AGENT_SPEED = 5.0
     AGENT_PUSH = AGENT_PUSH
+    KIND_HEIGHTS = KIND_HEIGHTS
 
     def _configure(self):
         o = self.options

@@ -95,7 +95,7 @@ import numpy as np
 
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import CT_PUCK, SUBSTEPS
-from .base import ArenaEnv, Option, float_in, int_in, is_bool
+from .base import ArenaEnv, Option, camera_options, float_in, int_in, is_bool
 
 ARENA_LENGTH = 70.0  # east-west, overall (REFERENCE.md section 5)
 ARENA_WIDTH = 40.0  # north-south (REFERENCE.md section 5)
@@ -239,6 +239,8 @@ OPTIONS = {
     "max_steps": Option(1000, int_in(1, 100_000), "decisions before truncation"),
     "randomize_colors": Option(False, is_bool,
                                "draw new colours for the six wall and floor pieces every step"),
+    # one forward camera per agent (REFERENCE.md section 7)
+    **camera_options((0.0,)),
 }
 
 #: Named presets: smaller versions of the same task for the training chapters.
@@ -267,6 +269,8 @@ class PlanarConstructionEnv(ArenaEnv):
     AGENT_MASS = AGENT_MASS
     AGENT_SPEED = AGENT_SPEED
     AGENT_PUSH = AGENT_PUSH
+    KIND_HEIGHTS = {"wall": WALL_HEIGHT, "target": 0.0, "puck": PUCK_HEIGHT,
+                    "placed_puck": PUCK_HEIGHT, "agent": 1.0}
     #: the wall boxes ``(center, (w, h), angle, piece index)``; they never move.
     walls = _WALLS
     #: the six wall and floor pieces (:class:`Piece`), in the order of ``piece_colors``.

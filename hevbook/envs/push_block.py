@@ -41,7 +41,7 @@ import numpy as np
 
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import CT_BLOCK, CT_GOAL, SUBSTEPS, rotated_box, rotation, square_walls
-from .base import ArenaEnv, Option, float_in, int_in, is_bool
+from .base import ArenaEnv, Option, camera_options, float_in, int_in, is_bool
 
 ARENA_SIZE = 25.0  # side of the square arena (REFERENCE.md section 3)
 GOAL_DEPTH = 4.3  # depth of the goal strip along one wall
@@ -51,7 +51,9 @@ BLOCK_MASS = {1: 10.0, 2: 100.0, 3: 150.0}  # REFERENCE.md section 3
 AGENT_PUSH = 400.0  # N; design: reaches 5 u/s within one decision when free
 #: floor friction of a size-k block in units of one agent's push: k - 1 agents cannot move it.
 BLOCK_FRICTION_IN_PUSHES = {k: k - 0.5 for k in BLOCK_SIZES}
-BLOCK_HEIGHT = 0.75  # for the cameras
+BLOCK_HEIGHT = 0.75  # for the cameras (REFERENCE.md section 3)
+WALL_HEIGHT = 1.5  # design: above the 1.35 camera, so the walls meet the sky in every view
+AGENT_HEIGHT = 1.0  # a 1 x 1 x 1 cube (REFERENCE.md section 2)
 SPAWN_CLEARANCE = 1.5  # half side of the clearance box (3 x 3) around a spawn point
 RL_CELLS = 32
 GT_CELLS = 64
@@ -73,6 +75,8 @@ OPTIONS = {
     "goal_depth": Option(GOAL_DEPTH, float_in(1.0, 8.0), "depth of the goal strip"),
     "max_steps": Option(1000, int_in(1, 100_000), "decisions before truncation"),
     "rotate_arena": Option(True, is_bool, "put the goal on a random wall at each reset"),
+    # two cameras per agent, yawed left and right (REFERENCE.md section 7)
+    **camera_options((33.0, -33.0)),
 }
 
 #: Named presets: smaller versions of the same task for the training chapters.
@@ -101,6 +105,8 @@ class PushBlockEnv(ArenaEnv):
     AGENT_MASS = 10.0
     AGENT_SPEED = 5.0
     AGENT_PUSH = AGENT_PUSH
+    KIND_HEIGHTS = {"wall": WALL_HEIGHT, "goal": 0.0, "block1": BLOCK_HEIGHT,
+                    "block2": BLOCK_HEIGHT, "block3": BLOCK_HEIGHT, "agent": AGENT_HEIGHT}
 
     @classmethod
     def _check_option_relations(cls, o):
