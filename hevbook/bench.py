@@ -4,11 +4,18 @@ Machines differ and are noisy, so every figure is printed beside a peer measured
 and the target is the ratio. ``envs`` steps every env in every frame with random actions (the
 observations of all live agents included, one process, one thread) beside the PettingZoo peer
 mpe2 ``simple_spread`` (3 agents, Parallel API) when mpe2 is installed.
+
+``render`` times the camera renderer (:class:`hevbook.render.SceneRenderer`) on the states of a
+random-action rollout of every env, pinned to one core: every camera of every live agent at the
+book's image size, and one image at the paper's 480 x 224. Its targets are absolute times on one
+core (REFERENCE.md section 7 sizes): a six-camera rig at the book size in 5 ms, one paper-size
+image in 3 ms.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import time
@@ -149,3 +156,125 @@ def write_json(result: dict, path: str) -> None:
         json.dump(result, f, indent=2)
         f.write("\n")
     os.replace(tmp, path)
+
+
+#: targets of ``bench render``: milliseconds on one core.
+RENDER_TARGETS_MS = {"rig_6_cameras_book": 5.0, "image_paper": 3.0}
+#: the paper's image size (REFERENCE.md section 7)
+PAPER_IMAGE_SIZE = (480, 224)
+
+
+def _pin_to_one_core():
+    """Pin this process to one CPU (where the OS allows it); returns how to undo it."""
+    if not hasattr(os, "sched_setaffinity"):
+        return lambda: None
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(before)})
+    return lambda: os.sched_setaffinity(0, before)
+
+
+def _render_row(name: str, frames: int, repeats: int, book_size, seed: int = 0) -> dict:
+    import hevbook
+    from .render import CameraRig, SceneRenderer
+    from .render.raster import render_scene
+
+    options = BENCH_OPTIONS.get(name, {})
+    best_frame = best_paper = math.inf
+    n_images = 0
+    for rep in range(repeats):
+        env = hevbook.make_env(name, **options)
+        env.reset(seed=seed + rep)
+        rng = np.random.default_rng(seed + rep)
+        renderer = SceneRenderer(env, CameraRig.for_env(env, book_size))
+        paper_rig = CameraRig.for_env(env, PAPER_IMAGE_SIZE)
+        frame_time = paper_time = 0.0
+        images = rendered = 0
+        for t in range(frames):
+            if not env.agents:
+                env.reset(seed=seed + rep + t + 1)
+            env.step({a: _random_action(env, a, rng) for a in env.agents})
+            if not env.agents:
+                continue
+            start = time.perf_counter()
+            out = renderer.render_all()
+            frame_time += time.perf_counter() - start
+            images += sum(len(v) for v in out.values())
+            rendered += 1
+            i = env.agent_name_mapping[env.agents[0]]
+            start = time.perf_counter()
+            R_wc, t_wc = paper_rig.world_to_camera(env.agent_poses()[i])
+            render_scene(renderer.scene(), paper_rig.camera, R_wc[0], t_wc[0], exclude_agent=i)
+            paper_time += time.perf_counter() - start
+        n_frames = max(rendered, 1)
+        best_frame = min(best_frame, frame_time / n_frames)
+        best_paper = min(best_paper, paper_time / n_frames)
+        n_images = images / n_frames
+        env.close()
+    frame_ms, paper_ms = 1e3 * best_frame, 1e3 * best_paper
+    rig_6_ms = frame_ms * 6 / n_images
+    return {"env": name, "options": options, "images_per_frame": n_images,
+            "book_size": list(book_size), "frame_ms": frame_ms, "frames_per_s": 1e3 / frame_ms,
+            "images_per_s_book": n_images * 1e3 / frame_ms, "rig_6_cameras_ms": rig_6_ms,
+            "target_rig_6_cameras_ms": RENDER_TARGETS_MS["rig_6_cameras_book"],
+            "paper_size": list(PAPER_IMAGE_SIZE), "image_paper_ms": paper_ms,
+            "images_per_s_paper": 1e3 / paper_ms,
+            "target_image_paper_ms": RENDER_TARGETS_MS["image_paper"]}
+
+
+def _random_action(env, agent, rng):
+    space = env.action_space(agent)
+    if hasattr(space, "nvec"):
+        return rng.integers(0, space.nvec)
+    return int(rng.integers(space.n))
+
+
+def bench_render(frames: int = 100, repeats: int = 3, envs=None, progress=True) -> dict:
+    """Camera images per second of every env, on one core.
+
+    For each env, ``frames`` states of a random rollout are rendered: all cameras of all live
+    agents at the profile's image size (the full-rig frame, scene building included), and one
+    480 x 224 image (its scene built too). The best mean of ``repeats`` runs is kept.
+
+    Returns:
+        ``{"benchmark": "render", "machine": ..., "targets_ms": ..., "rows": [{"env",
+        "images_per_frame", "frame_ms", "frames_per_s", "images_per_s_book",
+        "rig_6_cameras_ms", "image_paper_ms", "images_per_s_paper", ...}]}``.
+    """
+    import cv2
+
+    import hevbook
+    from .profiles import get_profile
+
+    envs = list(envs or hevbook.ENV_NAMES)
+    for name in envs:
+        if name not in hevbook.ENV_NAMES:
+            raise ValueError(f"unknown env {name!r}; allowed: {list(hevbook.ENV_NAMES)}")
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise ValueError(f"frames must be a positive integer, got {frames!r}")
+    book_size = get_profile().image_size
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    unpin = _pin_to_one_core()
+    rows = []
+    try:
+        for name in envs:
+            row = _render_row(name, frames, repeats, book_size)
+            rows.append(row)
+            if progress:
+                ok6 = "ok" if row["rig_6_cameras_ms"] <= row["target_rig_6_cameras_ms"] \
+                    else "above target"
+                okp = "ok" if row["image_paper_ms"] <= row["target_image_paper_ms"] \
+                    else "above target"
+                print(f"{name:<22} rig {row['images_per_frame']:.0f} images "
+                      f"{book_size[0]}x{book_size[1]}: {row['frame_ms']:6.2f} ms/frame "
+                      f"{row['frames_per_s']:6.0f} frames/s {row['images_per_s_book']:7.0f} "
+                      f"images/s; 6 cameras {row['rig_6_cameras_ms']:.2f} ms (target <= "
+                      f"{row['target_rig_6_cameras_ms']:g} ms: {ok6})", flush=True)
+                print(f"{'':<22} one 480x224 image: {row['image_paper_ms']:6.2f} ms "
+                      f"{row['images_per_s_paper']:6.0f} images/s (target <= "
+                      f"{row['target_image_paper_ms']:g} ms: {okp})", flush=True)
+    finally:
+        unpin()
+        cv2.setNumThreads(threads)
+    return {"benchmark": "render", "frames": frames, "repeats": repeats, "cores_used": 1,
+            "machine": machine_info(), "targets_ms": dict(RENDER_TARGETS_MS), "rows": rows}

@@ -57,10 +57,12 @@ def _cmd_bench(args) -> int:
     from . import bench
     from .profiles import get_profile
 
-    if args.what != "envs":
-        print(f"hevbook bench: unknown benchmark {args.what!r}; allowed: ['envs']",
+    if args.what not in ("envs", "render"):
+        print(f"hevbook bench: unknown benchmark {args.what!r}; allowed: ['envs', 'render']",
               file=sys.stderr)
         return 2
+    if args.what == "render":
+        return _bench_render(args)
     steps = args.steps if args.steps is not None else get_profile().bench_steps
     if steps < 1:
         print(f"hevbook bench: --steps must be positive, got {steps}", file=sys.stderr)
@@ -78,6 +80,44 @@ def _cmd_bench(args) -> int:
     peer_s = f", mpe2 {peer['steps_per_s']:.0f} steps/s" if peer else " (mpe2 not installed)"
     print(f"bench envs: {len(rows)} runs, slowest {worst['env']}/{worst['frame']} "
           f"{worst['steps_per_s']:.0f} steps/s{peer_s}{where}")
+    return 0
+
+
+def _cmd_collect(args) -> int:
+    from .data import record_dataset
+
+    options = {} if args.max_steps is None else {"max_steps": args.max_steps}
+    manifest = record_dataset(args.env, args.episodes, args.out, policy=args.policy,
+                              seed=args.seed, resume=args.resume,
+                              samples_per_shard=args.samples_per_shard, env_options=options,
+                              frame=args.frame, progress=not args.no_progress)
+    state = "complete" if manifest["complete"] else "incomplete"
+    print(f"collect {args.env}: {manifest['samples']} samples, {manifest['episodes_recorded']} "
+          f"episodes, {len(manifest['shards'])} shards ({state}) in {args.out}")
+    return 0
+
+
+def _bench_render(args) -> int:
+    from . import bench
+
+    frames = args.steps if args.steps is not None else 100
+    if frames < 1:
+        print(f"hevbook bench: --steps must be positive, got {frames}", file=sys.stderr)
+        return 2
+    result = bench.bench_render(frames=frames, repeats=args.repeats, envs=args.env)
+    result["command"] = "hevbook " + " ".join(args.argv)
+    result["commit"] = bench.source_commit()
+    if args.json:
+        bench.write_json(result, args.json)
+    rows = result["rows"]
+    worst = max(rows, key=lambda r: r["rig_6_cameras_ms"])
+    slowest = max(rows, key=lambda r: r["image_paper_ms"])
+    where = f"; results in {args.json}" if args.json else ""
+    print(f"bench render: {len(rows)} envs on one core, slowest 6-camera rig "
+          f"{worst['rig_6_cameras_ms']:.2f} ms ({worst['env']}, target <= "
+          f"{worst['target_rig_6_cameras_ms']:g} ms), slowest 480x224 image "
+          f"{slowest['image_paper_ms']:.2f} ms ({slowest['env']}, target <= "
+          f"{slowest['target_image_paper_ms']:g} ms){where}")
     return 0
 
 
@@ -104,12 +144,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", action="append", choices=list(hevbook.FRAMES),
                    help="only this frame (repeatable)")
     p.set_defaults(func=_cmd_baselines)
-    p = sub.add_parser("bench", help="run a benchmark (envs)",
-                       description="Measure throughput beside a peer in the same run.  Example: "
-                       "hevbook bench envs --steps 2000 --json bench-envs.json")
-    p.add_argument("what", help="which benchmark: envs")
+    p = sub.add_parser("bench", help="run a benchmark (envs, render)",
+                       description="Measure throughput: envs beside a peer in the same run, "
+                       "render against absolute times on one core.  Examples: "
+                       "hevbook bench envs --steps 2000 --json bench-envs.json; "
+                       "hevbook bench render --json bench-render.json")
+    p.add_argument("what", help="which benchmark: envs or render")
     p.add_argument("--steps", type=int, default=None,
-                   help="env steps per measurement (default: the profile's bench_steps)")
+                   help="env steps per measurement (default: the profile's bench_steps for "
+                   "envs, 100 rendered states for render)")
     p.add_argument("--repeats", type=int, default=3, help="measurements per row; best is kept")
     p.add_argument("--env", action="append", choices=list(hevbook.ENV_NAMES),
                    help="only this env (repeatable)")
@@ -117,6 +160,31 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only this frame (repeatable)")
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.set_defaults(func=_cmd_bench)
+    from .data.recorder import DEFAULT_SAMPLES_PER_SHARD
+    p = sub.add_parser("collect", help="record a perception dataset (camera images + ground truth)",
+                       description="Play a team and record every agent's camera images with "
+                       "the ground-truth grids in the three frames, in shards of whole episodes. "
+                       "Episode e uses seed SEED + e; --resume continues an interrupted "
+                       "recording and gives the same dataset.  Example: hevbook collect --env "
+                       "push_block --episodes 20 --out data/push_block")
+    p.add_argument("--env", required=True, choices=list(hevbook.ENV_NAMES), help="the env")
+    p.add_argument("--episodes", type=int, required=True, help="episodes in the dataset")
+    p.add_argument("--out", required=True, help="the dataset directory (new or empty, or the "
+                   "one to resume)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the recording in --out after its last complete shard")
+    p.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
+    p.add_argument("--policy", choices=["heuristic", "random"], default="heuristic",
+                   help="the team that plays (default heuristic)")
+    p.add_argument("--samples-per-shard", type=int, default=DEFAULT_SAMPLES_PER_SHARD,
+                   help=f"close a shard at the first episode end after this many samples "
+                   f"(default {DEFAULT_SAMPLES_PER_SHARD})")
+    p.add_argument("--frame", choices=list(hevbook.FRAMES), default="world",
+                   help="frame of the team's controller (the ground truth has all three)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="decisions per episode before truncation (default: the env's)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_collect)
     return parser
 
 

@@ -45,7 +45,7 @@ def test_baselines_prints_random_and_heuristic(capsys):
 
 def test_bad_input_exits_2_with_the_value(capsys):
     assert main(["bench", "renderer"]) == 2
-    assert "unknown benchmark 'renderer'; allowed: ['envs']" in capsys.readouterr().err
+    assert "unknown benchmark 'renderer'; allowed: ['envs', 'render']" in capsys.readouterr().err
     assert main(["bench", "envs", "--steps", "0"]) == 2
     assert "--steps must be positive, got 0" in capsys.readouterr().err
     assert main(["baselines", "--episodes", "0"]) == 2

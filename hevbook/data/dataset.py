@@ -1,0 +1,286 @@
+"""Reading perception datasets as a torch ``Dataset``, with checks, and splitting by episode.
+
+:func:`open_dataset` reads the manifest and checks that every shard is there with its recorded
+size; shards are opened lazily, and the first time a shard is opened its sha256 checksum, schema
+version, member shapes and dtypes and its episode list are checked against the manifest, so a
+damaged file fails with its name and what is wrong instead of training on garbage. A small LRU
+cache keeps the last opened shards' arrays in memory (a shard is decompressed whole), so read
+samples shard by shard: :class:`ShardGroupedSampler` shuffles that way.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+from collections import OrderedDict
+
+import numpy as np
+import torch
+from numpy.lib import format as npformat
+from torch.utils.data import Dataset, Sampler
+
+from .format import (SCHEMA_VERSION, TARGET_FRAMES, DatasetError, read_manifest,
+                     shard_members)
+
+_INPUT_KEYS = ("images", "camera_valid", "intrinsics", "rotations", "episode", "step", "seed",
+               "reference_agent")
+
+
+class PerceptionDataset(Dataset):
+    """The samples of a recorded perception dataset (use :func:`open_dataset`).
+
+    Each item is a dict of
+
+    * ``images``: float32 ``(cameras, 3, H, W)`` in [0, 1] (black for an invalid camera),
+    * ``intrinsics`` and ``rotations``: float32 ``(cameras, 3, 3)``, ``K`` and camera-to-body
+      ``R`` of each camera,
+    * ``camera_valid``: bool ``(cameras,)``, False for a removed agent's cameras,
+    * ``target``: float32 ``(classes, h, w)``, the ground truth in the chosen frame,
+    * ``episode``, ``step``, ``seed``, ``reference_agent`` (ints) and ``env`` (str),
+    * ``agent_poses``: float32 ``(n_agents, 3)`` true poses, only with ``include_poses=True``
+      (for analysis; never a model input).
+
+    Attributes:
+        manifest: the dataset's manifest.
+        episode_of_sample: int64 ``(len,)``, the episode index of every sample.
+        shard_of_sample: int64 ``(len,)``, the shard index of every sample.
+    """
+
+    def __init__(self, path: str, target: str = "world", cache_shards: int = 2,
+                 include_poses: bool = False):
+        if target not in TARGET_FRAMES:
+            raise ValueError(f"unknown target frame {target!r}; allowed: {list(TARGET_FRAMES)}")
+        if isinstance(cache_shards, bool) or not isinstance(cache_shards, int) or cache_shards < 1:
+            raise ValueError(f"cache_shards must be a positive integer, got {cache_shards!r}")
+        self.path = os.fspath(path)
+        self.target = target
+        self.cache_shards = cache_shards
+        self.include_poses = include_poses
+        self.manifest = read_manifest(self.path)
+        self._members = shard_members(self.manifest)
+        shards = self.manifest["shards"]
+        for shard in shards:
+            file = os.path.join(self.path, shard["file"])
+            if not os.path.isfile(file):
+                raise DatasetError(f"{file}: missing (the manifest lists it with "
+                                   f"{shard['samples']} samples)")
+            size = os.path.getsize(file)
+            if size != shard["bytes"]:
+                raise DatasetError(f"{file}: {size} bytes, the manifest says {shard['bytes']} "
+                                   f"(truncated or replaced)")
+        counts = np.array([s["samples"] for s in shards], dtype=np.int64)
+        self._starts = np.concatenate([[0], np.cumsum(counts)])
+        self.shard_of_sample = np.repeat(np.arange(len(shards), dtype=np.int64), counts)
+        self.episode_of_sample = np.concatenate(
+            [np.repeat(np.asarray(s["episodes"], dtype=np.int64), s["episode_lengths"])
+             for s in shards] or [np.zeros(0, dtype=np.int64)])
+        self._verified: set[int] = set()
+        self._cache: OrderedDict[int, dict] = OrderedDict()
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def __getstate__(self):  # worker processes start with an empty cache
+        state = dict(self.__dict__)
+        state["_cache"] = OrderedDict()
+        return state
+
+    def _load_shard(self, k: int) -> dict:
+        """Read shard ``k`` (checked the first time) and keep its arrays in the LRU cache."""
+        if k in self._cache:
+            self._cache.move_to_end(k)
+            return self._cache[k]
+        shard = self.manifest["shards"][k]
+        file = os.path.join(self.path, shard["file"])
+        try:
+            with open(file, "rb") as f:
+                data = f.read()
+        except OSError as err:
+            raise DatasetError(f"{file}: cannot be read ({err})") from None
+        if k not in self._verified:
+            self._check_bytes(file, shard, data)
+        keys = list(_INPUT_KEYS) + [f"target_{self.target}"]
+        if self.include_poses:
+            keys.append("agent_poses")
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+                if k not in self._verified:
+                    self._check_contents(file, shard, archive)
+                arrays = {key: archive[key] for key in keys}
+        except DatasetError:
+            raise
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError) as err:
+            raise DatasetError(f"{file}: unreadable shard ({err})") from None
+        self._verified.add(k)
+        self._cache[k] = arrays
+        while len(self._cache) > self.cache_shards:
+            self._cache.popitem(last=False)
+        return arrays
+
+    @staticmethod
+    def _check_bytes(file: str, shard: dict, data: bytes) -> None:
+        import hashlib
+
+        if len(data) != shard["bytes"]:
+            raise DatasetError(f"{file}: {len(data)} bytes, the manifest says {shard['bytes']} "
+                               f"(truncated or replaced)")
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != shard["sha256"]:
+            raise DatasetError(f"{file}: sha256 checksum {digest[:12]}... does not match the "
+                               f"manifest's {shard['sha256'][:12]}... (the file is corrupt)")
+
+    def _check_contents(self, file: str, shard: dict, archive) -> None:
+        n = shard["samples"]
+        names = set(archive.files)
+        expected = set(self._members) | {"env", "schema_version"}
+        missing = sorted(expected - names)
+        if missing:
+            raise DatasetError(f"{file}: missing members {missing}")
+        version = int(archive["schema_version"])
+        if version != SCHEMA_VERSION:
+            raise DatasetError(f"{file}: schema version {version} is not supported; this "
+                               f"hevbook reads version {SCHEMA_VERSION}")
+        env = str(archive["env"])
+        if env != self.manifest["env"]:
+            raise DatasetError(f"{file}: recorded in env {env!r}, the manifest says "
+                               f"{self.manifest['env']!r}")
+        for key, (shape, dtype) in self._members.items():  # headers only: no decompression
+            with archive.zip.open(f"{key}.npy") as member:
+                major, _ = npformat.read_magic(member)
+                read_header = (npformat.read_array_header_1_0 if major == 1
+                               else npformat.read_array_header_2_0)
+                got_shape, _, got_dtype = read_header(member)
+            if tuple(got_shape) != (n, *shape) or got_dtype != np.dtype(dtype):
+                raise DatasetError(
+                    f"{file}: member {key} is {got_dtype} {tuple(got_shape)}, expected "
+                    f"{dtype} {(n, *shape)} ({n} samples in the manifest)")
+        episode = archive["episode"]
+        want = np.repeat(np.asarray(shard["episodes"], dtype=np.int64), shard["episode_lengths"])
+        if not np.array_equal(episode, want):
+            raise DatasetError(f"{file}: its episode indices do not match the manifest's "
+                               f"episodes {shard['episodes']}")
+
+    def check(self) -> None:
+        """Open and check every shard now (a full read of the dataset)."""
+        for k in range(len(self.manifest["shards"])):
+            self._load_shard(k)
+
+    def __getitem__(self, index: int) -> dict:
+        n = len(self)
+        if isinstance(index, torch.Tensor):
+            index = int(index)
+        if not isinstance(index, (int, np.integer)) or not -n <= index < n:
+            raise IndexError(f"sample index {index!r} out of range for {n} samples")
+        index = int(index) % n
+        k = int(self.shard_of_sample[index])
+        j = index - int(self._starts[k])
+        a = self._load_shard(k)
+        images = torch.from_numpy(np.ascontiguousarray(a["images"][j].transpose(0, 3, 1, 2)))
+        item = {
+            "images": images.to(torch.float32).div_(255.0),
+            "intrinsics": torch.from_numpy(a["intrinsics"][j].copy()),
+            "rotations": torch.from_numpy(a["rotations"][j].copy()),
+            "camera_valid": torch.from_numpy(a["camera_valid"][j].copy()),
+            "target": torch.from_numpy(a[f"target_{self.target}"][j].astype(np.float32)),
+            "episode": int(a["episode"][j]),
+            "step": int(a["step"][j]),
+            "seed": int(a["seed"][j]),
+            "reference_agent": int(a["reference_agent"][j]),
+            "env": self.manifest["env"],
+        }
+        if self.include_poses:
+            item["agent_poses"] = torch.from_numpy(a["agent_poses"][j].astype(np.float32))
+        return item
+
+
+def open_dataset(path: str, target: str = "world", cache_shards: int = 2,
+                 include_poses: bool = False) -> PerceptionDataset:
+    """Open a recorded perception dataset.
+
+    Args:
+        path: the dataset directory (``hevbook collect --out``).
+        target: the frame of ``item["target"]``: ``"world"`` (the Herd's Eye View), ``"ego"``
+            or ``"ego_forward"``.
+        cache_shards: how many shards to keep decompressed in memory.
+        include_poses: also give each sample's true agent poses (analysis only).
+
+    Returns:
+        A :class:`PerceptionDataset`.
+
+    Raises:
+        ValueError: an unknown target frame.
+        DatasetError: no manifest, another schema version, or a listed shard that is missing or
+            of the wrong size; later, on first reading a shard, a bad checksum or contents.
+    """
+    return PerceptionDataset(path, target=target, cache_shards=cache_shards,
+                             include_poses=include_poses)
+
+
+def split_by_episode(dataset: PerceptionDataset, fraction: float,
+                     seed: int = 0) -> tuple[list[int], list[int]]:
+    """Split sample indices into training and validation by holding out whole episodes, so no
+    scene of a validation episode (nor its near-copy a decision earlier) is trained on.
+
+    Args:
+        dataset: a :class:`PerceptionDataset`.
+        fraction: the share of episodes held out, in (0, 1); at least one episode goes to each
+            side.
+        seed: which episodes are held out.
+
+    Returns:
+        ``(train_indices, validation_indices)``, each in increasing order.
+
+    Raises:
+        ValueError: ``fraction`` outside (0, 1), or fewer than two episodes.
+    """
+    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) \
+            or not 0.0 < fraction < 1.0:
+        raise ValueError(f"fraction must be a number in (0, 1), got {fraction!r}")
+    episodes = np.unique(dataset.episode_of_sample)
+    if episodes.size < 2:
+        raise ValueError(f"splitting by episode needs at least 2 episodes, the dataset at "
+                         f"{dataset.path} has {episodes.size}")
+    held = int(round(fraction * episodes.size))
+    held = min(max(held, 1), episodes.size - 1)
+    rng = np.random.default_rng(seed)
+    validation = rng.choice(episodes, size=held, replace=False)
+    is_val = np.isin(dataset.episode_of_sample, validation)
+    return np.flatnonzero(~is_val).tolist(), np.flatnonzero(is_val).tolist()
+
+
+class ShardGroupedSampler(Sampler):
+    """Shuffled indices that visit shards a few at a time, so the shard cache is not thrashed:
+    each epoch the shards are shuffled, taken ``group`` at a time, and the samples of a group
+    are shuffled together.
+
+    Args:
+        dataset: a :class:`PerceptionDataset`.
+        indices: the sample indices to draw from (e.g. the training side of
+            :func:`split_by_episode`); default all.
+        group: shards mixed at once; at most the dataset's ``cache_shards``.
+        seed: the shuffle; call :meth:`set_epoch` to change it every epoch.
+    """
+
+    def __init__(self, dataset: PerceptionDataset, indices=None, group: int | None = None,
+                 seed: int = 0):
+        self.indices = np.arange(len(dataset)) if indices is None else np.asarray(indices)
+        self.shard = dataset.shard_of_sample[self.indices] if len(self.indices) else \
+            np.zeros(0, dtype=np.int64)
+        self.group = dataset.cache_shards if group is None else int(group)
+        if self.group < 1:
+            raise ValueError(f"group must be a positive integer, got {group!r}")
+        self.seed, self.epoch = seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __iter__(self):
+        rng = np.random.default_rng([self.seed, self.epoch])
+        shards = rng.permutation(np.unique(self.shard))
+        for g in range(0, len(shards), self.group):
+            chosen = self.indices[np.isin(self.shard, shards[g:g + self.group])]
+            yield from (int(i) for i in rng.permutation(chosen))
