@@ -6,3 +6,4 @@ options:
 chapters:
   - file: book/01_environments
   - file: book/02_grid_sensors
+  - file: book/03_cameras

@@ -5,7 +5,7 @@ import pytest
 
 import hevbook
 from hevbook.render import KIND_COLORS, CameraRig, PinholeCamera, SceneRenderer, debug_camera
-from hevbook.render.raster import GROUND_COLOR, SKY_COLOR
+from hevbook.render.raster import GROUND_COLOR, SKY_COLOR, shade_mask
 from hevbook.sensors.grid import Footprints
 
 KINDS = ("wall", "pillar", "key", "agent")
@@ -32,18 +32,11 @@ class SceneStub:
 
 def shows(img, rgb, tol=10, min_pixels=1):
     """Whether at least ``min_pixels`` pixels have the colour ``rgb`` at some shade."""
-    base = np.asarray(rgb, dtype=np.float64)
-    px = img.reshape(-1, 3).astype(np.float64)
-    s = px @ base / (base @ base)
-    match = (np.abs(px - s[:, None] * base).max(axis=1) <= tol) & (s > 0.55) & (s < 1.05)
-    return int(match.sum()) >= min_pixels
+    return int(shade_mask(img, rgb, tol).sum()) >= min_pixels
 
 
 def fraction(img, rgb, tol=10):
-    base = np.asarray(rgb, dtype=np.float64)
-    px = img.reshape(-1, 3).astype(np.float64)
-    s = px @ base / (base @ base)
-    return float(((np.abs(px - s[:, None] * base).max(axis=1) <= tol) & (s > 0.55)).mean())
+    return float(shade_mask(img, rgb, tol).mean())
 
 
 def view_east(stub, size=(120, 56), x=0.0, y=0.0, yaw_deg=0.0):

@@ -336,7 +336,7 @@ def record_dataset(env_name: str, episodes: int, out: str, policy="heuristic", s
     manifest = _prepare_directory(out, resume, fresh)
     start = manifest["episodes_recorded"]
 
-    from tqdm.auto import tqdm
+    from tqdm import tqdm  # the plain bar: tqdm.auto warns in notebooks without ipywidgets
     bar = tqdm(total=episodes, initial=start, unit="episode", disable=not progress,
                desc=f"collect {env_name}", file=sys.stderr, dynamic_ncols=True)
     buffered, buffered_samples = [], 0

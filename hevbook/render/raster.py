@@ -435,3 +435,14 @@ class SceneRenderer:
         if not isinstance(camera, PinholeCamera):
             raise ValueError(f"camera must be a PinholeCamera, got {camera!r}")
         return render_scene(self.scene(), camera, R_wc, t_wc)
+
+
+def shade_mask(image: np.ndarray, rgb, tol: float = 10.0) -> np.ndarray:
+    """Which pixels of an ``(H, W, 3)`` image show the colour ``rgb`` at some shade (the
+    renderer darkens side faces to 55-100 % of a colour): ``(H, W)`` bool, for checking what a
+    camera sees."""
+    base = np.asarray(rgb, dtype=np.float64)
+    px = np.asarray(image, dtype=np.float64).reshape(-1, 3)
+    s = px @ base / (base @ base)
+    match = (np.abs(px - s[:, None] * base).max(axis=1) <= tol) & (s > 0.55) & (s < 1.05)
+    return match.reshape(np.shape(image)[:2])
