@@ -201,6 +201,10 @@ def main(argv=None) -> int:
     except ValueError as err:  # a user's mistake: one line, no traceback
         print(f"hevbook {args.verb}: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        hint = " (run it again with --resume to continue)" if args.verb == "collect" else ""
+        print(f"hevbook {args.verb}: interrupted{hint}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
