@@ -43,6 +43,8 @@ parse:
     - amsmath
     - deflist
     - substitution
+  myst_substitutions:
+    version: "0.1.0"
 
 #######################################################################################
 # Citations
@@ -80,9 +82,44 @@ latex:
 
 #######################################################################################
 sphinx:
+  # The API reference (book/api) is generated from the docstrings: autodoc reads them,
+  # napoleon reads their Google-style Args/Returns/Raises sections, autosummary lists the names.
+  extra_extensions:
+    - sphinx.ext.autodoc
+    - sphinx.ext.autosummary
+    - sphinx.ext.napoleon
+  # hevbook_autodoc: how data and attribute docstrings reach napoleon (see its docstring).
+  local_extensions:
+    hevbook_autodoc: book/api/_ext
   config:
     numfig: true
     # In-text citations read "[Nash et al., 2023]"; {cite:t} reads "Nash et al. [2023]".
     bibtex_reference_style: author_year
     # Cross-references must resolve: with `-n` every unresolved reference is a warning.
     nitpicky: true
+    # -- API reference ------------------------------------------------------------------
+    autodoc_member_order: bysource
+    autodoc_default_options:
+      show-inheritance: true
+    # Types go into the argument descriptions, and only for arguments the docstring names.
+    autodoc_typehints: description
+    autodoc_typehints_description_target: documented_params
+    autodoc_class_signature: mixed
+    # Summary tables only: no generated stub pages (only the pages in _toc.yml are built).
+    autosummary_generate: false
+    napoleon_google_docstring: true
+    napoleon_numpy_docstring: false
+    napoleon_use_rtype: false
+    # No intersphinx offline: references to types of other packages cannot resolve, so they
+    # are ignored by package, never one by one in our own names.
+    nitpick_ignore_regex:
+      # numpy arrays, generators and dtypes in type hints
+      - [py:.*, "(numpy|np)(\\..*)?"]
+      # torch.utils.data.Dataset / Sampler (base classes of the dataset and its sampler)
+      - [py:.*, "torch(\\..*)?"]
+      # gymnasium.spaces.Space and its subclasses (action and observation spaces)
+      - [py:.*, "(gymnasium|spaces)(\\..*)?"]
+      # pymunk.Body / Shape / Space (the physics world's handles)
+      - [py:.*, "pymunk(\\..*)?"]
+      # pettingzoo.utils.env.ParallelEnv (base class of every env)
+      - [py:.*, "pettingzoo(\\..*)?"]

@@ -7,3 +7,13 @@ chapters:
   - file: book/01_environments
   - file: book/02_grid_sensors
   - file: book/03_cameras
+  - file: book/benchmarks
+  # API reference: generated from the package's docstrings (book/api).
+  - file: book/api/index
+    sections:
+      - file: book/api/envs
+      - file: book/api/policies
+      - file: book/api/sensors
+      - file: book/api/render
+      - file: book/api/data
+      - file: book/api/utilities

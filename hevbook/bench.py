@@ -5,11 +5,16 @@ and the target is the ratio. ``envs`` steps every env in every frame with random
 observations of all live agents included, one process, one thread) beside the PettingZoo peer
 mpe2 ``simple_spread`` (3 agents, Parallel API) when mpe2 is installed.
 
-``render`` times the camera renderer (:class:`hevbook.render.SceneRenderer`) on the states of a
+``render`` times the camera renderer
+(:class:`hevbook.render.SceneRenderer <hevbook.render.raster.SceneRenderer>`) on the states of a
 random-action rollout of every env, pinned to one core: every camera of every live agent at the
 book's image size, and one image at the paper's 480 x 224. Its targets are absolute times on one
 core (REFERENCE.md section 7 sizes): a six-camera rig at the book size in 5 ms, one paper-size
 image in 3 ms.
+
+``all`` runs every benchmark of the registry :data:`BENCHMARKS` in one go and writes one JSON
+file: the machine it ran on (CPU, cores, torch threads, versions), the date, the command and
+the commit, and each benchmark's result as ``hevbook bench NAME`` would write it.
 """
 
 from __future__ import annotations
@@ -19,14 +24,16 @@ import math
 import os
 import platform
 import time
+from dataclasses import dataclass
 from datetime import datetime, timezone
+from typing import Callable
 
 import numpy as np
 
 #: targets of ``bench envs``: the least ratio to mpe2's rate in every frame.
 ENV_TARGETS = {"push_block": 1.5, "dungeon_escape": 1.5, "planar_construction": 0.5}
-#: options of the benchmarked envs: the paper's defaults, with Planar Construction at its
-#: largest (16 pucks) so the figure is the worst case.
+#: options of the benchmarked envs (the paper's defaults), with Planar Construction at its
+#: largest, 16 pucks, so the figure is the worst case.
 BENCH_OPTIONS = {"planar_construction": {"min_pucks": 16, "max_pucks": 16}}
 
 
@@ -91,9 +98,19 @@ def machine_info() -> dict:
 def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=True) -> dict:
     """Env steps per second for each env and frame, with mpe2's ``simple_spread`` beside them.
 
+    Args:
+        steps: random-action env steps per measurement.
+        repeats: measurements per env and frame; the best is kept.
+        envs: env names to measure (default: all).
+        frames: frames to measure (default: all).
+        progress: print a line per measurement.
+
     Returns:
         ``{"machine": ..., "peer": {"name", "steps_per_s"} or None, "rows": [{"env", "frame",
         "agents", "steps_per_s", "ratio", "target"}]}``.
+
+    Raises:
+        ValueError: for an unknown env or frame.
     """
     import hevbook
 
@@ -150,7 +167,12 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
 
 
 def write_json(result: dict, path: str) -> None:
-    """Write a benchmark result atomically (temp file, then rename)."""
+    """Write a benchmark result atomically (temp file, then rename).
+
+    Args:
+        result: what :func:`bench_envs` or :func:`bench_render` returned.
+        path: the JSON file to write.
+    """
     tmp = f"{path}.tmp"
     with open(tmp, "w") as f:
         json.dump(result, f, indent=2)
@@ -235,10 +257,19 @@ def bench_render(frames: int = 100, repeats: int = 3, envs=None, progress=True) 
     agents at the profile's image size (the full-rig frame, scene building included), and one
     480 x 224 image (its scene built too). The best mean of ``repeats`` runs is kept.
 
+    Args:
+        frames: states rendered per env.
+        repeats: runs per env; the best mean is kept.
+        envs: env names to measure (default: all).
+        progress: print a line per env.
+
     Returns:
         ``{"benchmark": "render", "machine": ..., "targets_ms": ..., "rows": [{"env",
         "images_per_frame", "frame_ms", "frames_per_s", "images_per_s_book",
         "rig_6_cameras_ms", "image_paper_ms", "images_per_s_paper", ...}]}``.
+
+    Raises:
+        ValueError: for an unknown env or a ``frames`` that is not a positive integer.
     """
     import cv2
 
@@ -278,3 +309,136 @@ def bench_render(frames: int = 100, repeats: int = 3, envs=None, progress=True) 
         cv2.setNumThreads(threads)
     return {"benchmark": "render", "frames": frames, "repeats": repeats, "cores_used": 1,
             "machine": machine_info(), "targets_ms": dict(RENDER_TARGETS_MS), "rows": rows}
+
+
+# ---------------------------------------------------------------------------------------------
+# Every benchmark at once: ``hevbook bench all``
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    """One benchmark of the registry :data:`BENCHMARKS` (what ``hevbook bench all`` runs).
+
+    Attributes:
+        name: the verb's argument, ``hevbook bench NAME``.
+        run: ``run(steps, repeats, envs, frames, progress) -> dict``, the result written to
+            JSON; ``steps=None`` means the benchmark's own default size.
+        summary: one line saying what is measured and against what.
+        steps_help: what ``--steps`` counts in this benchmark.
+        requires: modules the benchmark cannot run without (it is skipped, with the reason
+            recorded, where one is missing).
+    """
+
+    name: str
+    run: Callable[..., dict]
+    summary: str
+    steps_help: str = "steps"
+    requires: tuple[str, ...] = ()
+
+
+def _run_envs(steps, repeats, envs, frames, progress):
+    from .profiles import get_profile
+
+    steps = get_profile().bench_steps if steps is None else steps
+    return bench_envs(steps=steps, repeats=repeats, envs=envs, frames=frames,
+                      progress=progress)
+
+
+def _run_render(steps, repeats, envs, frames, progress):
+    return bench_render(frames=100 if steps is None else steps, repeats=repeats, envs=envs,
+                        progress=progress)
+
+
+#: every benchmark of the project, in the order ``hevbook bench all`` runs them; a new one
+#: joins with :func:`register`.
+BENCHMARKS: dict[str, Benchmark] = {}
+
+
+def register(benchmark: Benchmark) -> Benchmark:
+    """Add a benchmark to :data:`BENCHMARKS` (and so to ``hevbook bench all``).
+
+    Args:
+        benchmark: the entry; its name must be new and must not be ``all``.
+
+    Returns:
+        the same entry.
+
+    Raises:
+        ValueError: for a name already registered, or ``all``.
+    """
+    if benchmark.name == "all" or benchmark.name in BENCHMARKS:
+        raise ValueError(f"benchmark name {benchmark.name!r} is taken; registered: "
+                         f"{list(BENCHMARKS)}")
+    BENCHMARKS[benchmark.name] = benchmark
+    return benchmark
+
+
+register(Benchmark("envs", _run_envs, "env steps per second of every env and frame beside "
+                   "mpe2 simple_spread, one process", "env steps per measurement "
+                   "(default: the profile's bench_steps)"))
+register(Benchmark("render", _run_render, "camera images per second of every env on one "
+                   "core, against absolute times", "rendered states per measurement "
+                   "(default 100)", requires=("cv2",)))
+
+
+def run_machine_info() -> dict:
+    """:func:`machine_info` with torch beside it: its version and ``torch.get_num_threads()``
+    (``None`` where torch is not installed)."""
+    info = machine_info()
+    try:
+        import torch
+    except ImportError:
+        info.update(torch=None, torch_threads=None)
+    else:
+        info.update(torch=torch.__version__, torch_threads=torch.get_num_threads())
+    return info
+
+
+def bench_all(steps: int | None = None, repeats: int = 3, envs=None, frames=None,
+              names=None, progress: bool = True) -> dict:
+    """Run every registered benchmark (or those in ``names``) one after the other.
+
+    Args:
+        steps: the size of each benchmark's measurements (what it counts is the
+            ``steps_help`` of each one's :class:`Benchmark`); ``None`` for each one's default.
+        repeats: measurements per row; the best is kept.
+        envs: only these envs (default all).
+        frames: only these frames, where a benchmark has frames (default all).
+        names: only these benchmarks, in registry order (default all of :data:`BENCHMARKS`).
+        progress: print each benchmark's lines as it runs.
+
+    Returns:
+        ``{"benchmark": "all", "format": 1, "machine": ..., "date": ..., "benchmarks":
+        {name: result of that benchmark (with its own "machine" and "seconds")}, "skipped":
+        {name: reason}}``; ``"command"`` and ``"commit"`` are the caller's to add.
+
+    Raises:
+        ValueError: for an unknown benchmark name or bad sizes.
+    """
+    names = list(BENCHMARKS) if names is None else list(names)
+    for name in names:
+        if name not in BENCHMARKS:
+            raise ValueError(f"unknown benchmark {name!r}; allowed: {list(BENCHMARKS)}")
+    if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int)
+                              or steps < 1):
+        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    machine = run_machine_info()
+    result = {"benchmark": "all", "format": 1, "machine": machine, "date": machine["date"],
+              "steps": steps, "repeats": repeats, "benchmarks": {}, "skipped": {}}
+    import importlib.util
+
+    for name in (n for n in BENCHMARKS if n in names):
+        entry = BENCHMARKS[name]
+        missing = [m for m in entry.requires if importlib.util.find_spec(m) is None]
+        if missing:
+            result["skipped"][name] = f"not installed: {', '.join(missing)}"
+            if progress:
+                print(f"== bench {name}: skipped ({result['skipped'][name]})", flush=True)
+            continue
+        if progress:
+            print(f"== bench {name}: {entry.summary}", flush=True)
+        start = time.perf_counter()
+        out = entry.run(steps, repeats, envs, frames, progress)
+        out["seconds"] = time.perf_counter() - start
+        result["benchmarks"][name] = out
+    return result

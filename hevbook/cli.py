@@ -57,10 +57,12 @@ def _cmd_bench(args) -> int:
     from . import bench
     from .profiles import get_profile
 
-    if args.what not in ("envs", "render"):
-        print(f"hevbook bench: unknown benchmark {args.what!r}; allowed: ['envs', 'render']",
-              file=sys.stderr)
+    if args.what not in bench.BENCHMARKS and args.what != "all":
+        print(f"hevbook bench: unknown benchmark {args.what!r}; allowed: "
+              f"{list(bench.BENCHMARKS)}, or all for every one", file=sys.stderr)
         return 2
+    if args.what == "all":
+        return _bench_all(args)
     if args.what == "render":
         return _bench_render(args)
     steps = args.steps if args.steps is not None else get_profile().bench_steps
@@ -121,6 +123,32 @@ def _bench_render(args) -> int:
     return 0
 
 
+def _bench_all(args) -> int:
+    import os
+    from datetime import datetime, timezone
+
+    from . import bench
+
+    if args.steps is not None and args.steps < 1:
+        print(f"hevbook bench: --steps must be positive, got {args.steps}", file=sys.stderr)
+        return 2
+    # by default named after the day the run starts (UTC, as its "date"); the folder is made
+    # before the run, so a path that cannot be written fails before the benchmarks, not after
+    day = datetime.now(timezone.utc).date().isoformat()
+    path = args.json or os.path.join("results", "bench", f"all-{day}.json")
+    if os.path.dirname(path):
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+    result = bench.bench_all(steps=args.steps, repeats=args.repeats, envs=args.env,
+                             frames=args.frame)
+    result["command"] = "hevbook " + " ".join(args.argv)
+    result["commit"] = bench.source_commit()
+    bench.write_json(result, path)
+    ran = ", ".join(f"{name} {out['seconds']:.1f} s" for name, out in result["benchmarks"].items())
+    skipped = "".join(f"; {name} skipped ({why})" for name, why in result["skipped"].items())
+    print(f"bench all: {ran}{skipped}; results in {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     import hevbook
 
@@ -144,15 +172,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", action="append", choices=list(hevbook.FRAMES),
                    help="only this frame (repeatable)")
     p.set_defaults(func=_cmd_baselines)
-    p = sub.add_parser("bench", help="run a benchmark (envs, render)",
+    p = sub.add_parser("bench", help="run a benchmark (envs, render, or all of them)",
                        description="Measure throughput: envs beside a peer in the same run, "
-                       "render against absolute times on one core.  Examples: "
-                       "hevbook bench envs --steps 2000 --json bench-envs.json; "
-                       "hevbook bench render --json bench-render.json")
-    p.add_argument("what", help="which benchmark: envs or render")
+                       "render against absolute times on one core; all runs every benchmark "
+                       "and writes one JSON file with the machine, date, command and commit.  "
+                       "Examples: hevbook bench envs --steps 2000 --json bench-envs.json; "
+                       "hevbook bench render --json bench-render.json; hevbook bench all")
+    p.add_argument("what", help="which benchmark: envs, render, or all (every benchmark; "
+                   "its JSON goes to results/bench/all-DATE.json unless --json says where)")
     p.add_argument("--steps", type=int, default=None,
                    help="env steps per measurement (default: the profile's bench_steps for "
-                   "envs, 100 rendered states for render)")
+                   "envs, 100 rendered states for render; with all, the size of each one)")
     p.add_argument("--repeats", type=int, default=3, help="measurements per row; best is kept")
     p.add_argument("--env", action="append", choices=list(hevbook.ENV_NAMES),
                    help="only this env (repeatable)")
@@ -189,6 +219,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Run the ``hevbook`` command line.
+
+    Args:
+        argv: the arguments after the program name (default: ``sys.argv[1:]``).
+
+    Returns:
+        The exit status: 0 on success, 2 for a user's mistake (a one-line message on stderr
+        instead of a traceback), 130 when interrupted.
+    """
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)

@@ -66,6 +66,9 @@ def get_profile(name: str | None = None) -> Profile:
     Args:
         name: ``ci``, ``book`` or ``paper``; ``None`` reads the environment variable.
 
+    Returns:
+        The :class:`Profile`.
+
     Raises:
         ValueError: if the name is not one of the profiles.
     """
@@ -78,7 +81,11 @@ def get_profile(name: str | None = None) -> Profile:
 
 
 def profile_table() -> list[dict]:
-    """All profiles as rows of a table (for the book's how-to-run page)."""
+    """All profiles as rows of a table (for the book's how-to-run page).
+
+    Returns:
+        One dict of field name -> value per profile, in the order of :data:`PROFILES`.
+    """
     return [{f.name: getattr(p, f.name) for f in fields(p)} for p in PROFILES.values()]
 
 

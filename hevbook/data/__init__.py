@@ -1,10 +1,11 @@
 """Perception datasets: record camera images with their ground truth, and read them back.
 
-* :func:`record_dataset` (``hevbook collect``) plays a team and writes shards of episodes.
-* :func:`open_dataset` reads them as a torch ``Dataset``; :func:`split_by_episode` holds out
-  whole episodes for validation.
+* :func:`~hevbook.data.recorder.record_dataset` (``hevbook collect``) plays a team and writes
+  shards of episodes.
+* :func:`~hevbook.data.dataset.open_dataset` reads them as a torch ``Dataset``;
+  :func:`~hevbook.data.dataset.split_by_episode` holds out whole episodes for validation.
 * :mod:`hevbook.data.format` documents the layout on disk (schema version
-  :data:`SCHEMA_VERSION`).
+  :data:`~hevbook.data.format.SCHEMA_VERSION`).
 """
 
 from .dataset import PerceptionDataset, ShardGroupedSampler, open_dataset, split_by_episode

@@ -41,6 +41,16 @@ class PerceptionDataset(Dataset):
     * ``agent_poses``: float32 ``(n_agents, 3)`` true poses, only with ``include_poses=True``
       (for analysis; never a model input).
 
+    Args:
+        path: the dataset directory.
+        target: the frame of ``item["target"]``: ``"world"``, ``"ego"`` or ``"ego_forward"``.
+        cache_shards: how many shards to keep decompressed in memory.
+        include_poses: also give each sample's true agent poses (analysis only).
+
+    Raises:
+        ValueError: an unknown target frame or a bad ``cache_shards``.
+        DatasetError: see :func:`open_dataset`.
+
     Attributes:
         manifest: the dataset's manifest.
         episode_of_sample: int64 ``(len,)``, the episode index of every sample.
@@ -260,6 +270,9 @@ class ShardGroupedSampler(Sampler):
             :func:`split_by_episode`); default all.
         group: shards mixed at once; at most the dataset's ``cache_shards``.
         seed: the shuffle; call :meth:`set_epoch` to change it every epoch.
+
+    Raises:
+        ValueError: for a ``group`` below 1.
     """
 
     def __init__(self, dataset: PerceptionDataset, indices=None, group: int | None = None,
@@ -273,6 +286,11 @@ class ShardGroupedSampler(Sampler):
         self.seed, self.epoch = seed, 0
 
     def set_epoch(self, epoch: int) -> None:
+        """Use the shuffle of ``epoch`` from the next iteration on.
+
+        Args:
+            epoch: the epoch number; with ``seed`` it seeds the shuffle.
+        """
         self.epoch = int(epoch)
 
     def __len__(self) -> int:

@@ -3,7 +3,8 @@
 A perception sample is one scene, seen at one decision of an episode: what every agent's cameras
 see, where each camera points on its agent, and the top-down ground truth the perception model
 must produce (REFERENCE.md sections 6 and 7). ``hevbook collect`` and
-:func:`hevbook.data.record_dataset` write it; :func:`hevbook.data.open_dataset` reads it.
+:func:`hevbook.data.record_dataset <hevbook.data.recorder.record_dataset>` write it;
+:func:`hevbook.data.open_dataset <hevbook.data.dataset.open_dataset>` reads it.
 
 Layout
 ------
@@ -58,7 +59,8 @@ The ground truth is occupancy (a cell is set when any part of a footprint covers
 stored as 0/1 bytes; the reader returns float32. ``agent_poses`` is there for analysis (where
 was the team when the model failed?) and is never a model input: the Herd's Eye View model must
 localise from pixels, so each sample gives ``K`` and ``R`` per camera but not the agent's place
-in the world (REFERENCE.md section 7). :func:`open_dataset` leaves the poses out unless asked.
+in the world (REFERENCE.md section 7). :func:`~hevbook.data.dataset.open_dataset` leaves the
+poses out unless asked.
 
 ``manifest.json`` holds: ``format`` (``"hevbook-perception"``), ``schema_version``,
 ``hevbook_version``, ``env``, ``frame`` (of the recording team's controller), ``env_options``
@@ -102,12 +104,26 @@ class DatasetError(ValueError):
 
 
 def shard_name(index: int) -> str:
-    """The file name of shard ``index``: ``shard-00000.npz``."""
+    """The file name of shard ``index``: ``shard-00000.npz``.
+
+    Args:
+        index: the shard's position in the manifest, from 0.
+
+    Returns:
+        The file name, without a directory.
+    """
     return f"shard-{index:05d}.npz"
 
 
 def shard_members(manifest: dict) -> dict[str, tuple[tuple, str]]:
-    """Member name -> (shape without the leading sample axis, dtype) of a shard of ``manifest``."""
+    """Member name -> (shape without the leading sample axis, dtype) of a shard of ``manifest``.
+
+    Args:
+        manifest: a dataset manifest (see :func:`read_manifest`).
+
+    Returns:
+        ``{member: (shape, dtype name)}``.
+    """
     width, height = manifest["image_size"]
     cams, classes = manifest["n_cameras"], len(manifest["classes"])
     members = {
@@ -143,7 +159,15 @@ def _fsync_dir(directory: str) -> None:
 
 def write_atomic(path: str, write: Callable) -> None:
     """Write ``path`` through ``write(file)`` into a temporary file beside it, fsync it and
-    rename it over ``path``, so a reader or a crash sees the old file or the new one, whole."""
+    rename it over ``path``, so a reader or a crash sees the old file or the new one, whole.
+
+    Args:
+        path: the file to write.
+        write: ``write(file)`` writes the contents into a binary file object.
+
+    Raises:
+        OSError: when the file cannot be written (the temporary file is removed).
+    """
     directory, name = os.path.split(os.path.abspath(path))
     tmp = os.path.join(directory, f"{TEMP_PREFIX}{name}.{os.getpid()}")
     try:
@@ -165,6 +189,11 @@ def write_shard(path: str, arrays: dict[str, np.ndarray], compresslevel: int = 6
     The archive is what ``np.savez_compressed`` writes (deflated ``.npy`` members, readable by
     ``np.load``), with a fixed member date so that it is reproducible byte for byte.
 
+    Args:
+        path: the ``.npz`` file to write.
+        arrays: member name -> array (no object arrays).
+        compresslevel: the deflate level, 0 to 9.
+
     Returns:
         ``{"bytes": size, "sha256": hex digest}`` of the file written.
     """
@@ -183,7 +212,12 @@ def write_shard(path: str, arrays: dict[str, np.ndarray], compresslevel: int = 6
 
 
 def write_manifest(directory: str, manifest: dict) -> None:
-    """Write ``manifest.json`` into ``directory`` atomically."""
+    """Write ``manifest.json`` into ``directory`` atomically.
+
+    Args:
+        directory: the dataset directory.
+        manifest: the manifest, JSON-serialisable.
+    """
     text = json.dumps(manifest, indent=1) + "\n"
     write_atomic(os.path.join(directory, MANIFEST_NAME), lambda f: f.write(text.encode()))
 
@@ -194,6 +228,12 @@ _MANIFEST_KEYS = ("schema_version", "env", "image_size", "n_agents", "cameras_pe
 
 def read_manifest(directory: str) -> dict:
     """Read and check ``DIR/manifest.json``.
+
+    Args:
+        directory: the dataset directory.
+
+    Returns:
+        The manifest as a dict.
 
     Raises:
         DatasetError: no manifest, unreadable JSON, another format or schema version, missing
@@ -226,7 +266,15 @@ def read_manifest(directory: str) -> dict:
 
 
 def sha256_file(path: str, chunk: int = 1 << 22) -> str:
-    """The sha256 hex digest of a file."""
+    """The sha256 hex digest of a file.
+
+    Args:
+        path: the file.
+        chunk: bytes read at a time.
+
+    Returns:
+        The digest as 64 hex digits.
+    """
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         while True:

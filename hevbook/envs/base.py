@@ -55,7 +55,15 @@ class Option:
 
 
 def int_in(lo: int, hi: int) -> Callable[[Any], str | None]:
-    """A check for an integer in ``[lo, hi]``."""
+    """A check for an integer in ``[lo, hi]``.
+
+    Args:
+        lo: the smallest allowed value.
+        hi: the largest allowed value.
+
+    Returns:
+        ``check(x)``: ``None`` for a good value, else a phrase saying what is allowed.
+    """
     def check(x):
         if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or not lo <= x <= hi:
             return f"an integer in [{lo}, {hi}]"
@@ -64,7 +72,15 @@ def int_in(lo: int, hi: int) -> Callable[[Any], str | None]:
 
 
 def float_in(lo: float, hi: float) -> Callable[[Any], str | None]:
-    """A check for a real number in ``[lo, hi]``."""
+    """A check for a real number in ``[lo, hi]``.
+
+    Args:
+        lo: the smallest allowed value.
+        hi: the largest allowed value.
+
+    Returns:
+        ``check(x)``: ``None`` for a good value, else a phrase saying what is allowed.
+    """
     def check(x):
         if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) \
                 or not lo <= float(x) <= hi:
@@ -74,7 +90,14 @@ def float_in(lo: float, hi: float) -> Callable[[Any], str | None]:
 
 
 def is_bool(x) -> str | None:
-    """A check for ``True`` or ``False``."""
+    """A check for ``True`` or ``False``.
+
+    Args:
+        x: the value to check.
+
+    Returns:
+        ``None`` for a bool, else a phrase saying what is allowed.
+    """
     return None if isinstance(x, (bool, np.bool_)) else "True or False"
 
 
@@ -94,6 +117,9 @@ def camera_options(yaws: tuple) -> dict[str, Option]:
     Args:
         yaws: the default yaw of each camera relative to the agent's heading, degrees, left
             positive.
+
+    Returns:
+        ``{"camera_yaws", "camera_height", "camera_hfov"}`` as :class:`Option` objects.
     """
     return {
         "camera_yaws": Option(tuple(yaws), _camera_yaws,
@@ -182,7 +208,19 @@ class ArenaEnv(ParallelEnv):
     # -- options ----------------------------------------------------------------------------
     @classmethod
     def resolve_options(cls, preset: str | None, options: dict) -> dict:
-        """The defaults, updated by the preset, then by ``options``, all checked."""
+        """The defaults, updated by the preset, then by ``options``, all checked.
+
+        Args:
+            preset: a name in ``PRESETS``, or ``None``.
+            options: option values by name, applied after the preset.
+
+        Returns:
+            Every option's value by name.
+
+        Raises:
+            ValueError: an unknown preset or option, an option out of range, or options that
+                do not fit together.
+        """
         if preset is not None and preset not in cls.PRESETS:
             raise ValueError(f"unknown preset {preset!r} for {cls.NAME}; allowed: "
                              f"{sorted(cls.PRESETS)}")
@@ -214,14 +252,41 @@ class ArenaEnv(ParallelEnv):
         return GridSensor(frame, shape, cell_size, channels, self.KINDS)
 
     def ground_truth_sensor(self, frame: str) -> GridSensor:
-        """The perception ground-truth grid (REFERENCE.md section 6) in ``frame``."""
+        """The perception ground-truth grid (REFERENCE.md section 6) in ``frame``.
+
+        Args:
+            frame: ``"world"``, ``"ego"`` or ``"ego_forward"``.
+
+        Returns:
+            A :class:`~hevbook.sensors.grid.GridSensor` with the env's ground-truth channels.
+
+        Raises:
+            ValueError: for an unknown frame.
+        """
         return self._make_sensor(frame, self.GT_GRID, self.gt_cell_size, self.GT_CHANNELS)
 
     # -- spaces -----------------------------------------------------------------------------
     def observation_space(self, agent: str) -> spaces.Space:
+        """The observation space of ``agent``: a ``Box(0, 1, (channels, 32, 32), float32)``.
+
+        Args:
+            agent: one of ``possible_agents``.
+
+        Raises:
+            KeyError: for an unknown agent.
+        """
         return self._observation_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Space:
+        """The action space of ``agent``: ``MultiDiscrete([3, 3])`` in the world frame,
+        ``Discrete(7)`` (see :data:`EGO_ACTIONS`) in the ego frames.
+
+        Args:
+            agent: one of ``possible_agents``.
+
+        Raises:
+            KeyError: for an unknown agent.
+        """
         return self._action_spaces[agent]
 
     # -- reset / step -----------------------------------------------------------------------
@@ -235,6 +300,9 @@ class ArenaEnv(ParallelEnv):
 
         Returns:
             ``(observations, infos)`` for every agent.
+
+        Raises:
+            ValueError: for a seed that is not a non-negative integer or ``None``.
         """
         if seed is not None:
             if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -420,14 +488,35 @@ class ArenaEnv(ParallelEnv):
         return self._observe()
 
     def observe(self, agent: str) -> np.ndarray:
-        """The current grid observation of one agent."""
+        """The current grid observation of one agent.
+
+        Args:
+            agent: one of ``possible_agents``.
+
+        Returns:
+            ``(channels, 32, 32)`` float32 in the env's frame.
+
+        Raises:
+            ValueError: for an unknown agent.
+        """
         if agent not in self.agent_name_mapping:
             raise ValueError(f"unknown agent {agent!r}; allowed: {self.possible_agents}")
         return self._observe([agent])[agent]
 
     def grid_observation(self, agent: str, frame: str | None = None) -> np.ndarray:
         """``agent``'s RL grid of the current scene in ``frame`` (default: the env's own frame),
-        for comparing the frames on one scene; the env's own observations are unchanged."""
+        for comparing the frames on one scene; the env's own observations are unchanged.
+
+        Args:
+            agent: one of ``possible_agents``.
+            frame: ``"world"``, ``"ego"``, ``"ego_forward"`` or ``None`` (the env's frame).
+
+        Returns:
+            ``(channels, 32, 32)`` float32.
+
+        Raises:
+            ValueError: for an unknown agent or frame.
+        """
         if agent not in self.agent_name_mapping:
             raise ValueError(f"unknown agent {agent!r}; allowed: {self.possible_agents}")
         frame = self.frame if frame is None else frame
@@ -443,7 +532,11 @@ class ArenaEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         """The global state for a centralised critic: the world-frame grid of the RL channels
-        with all agents in one ``agent`` channel, shape ``state_space.shape``."""
+        with all agents in one ``agent`` channel, shape ``state_space.shape``.
+
+        Raises:
+            EpisodeOver: when called before the first ``reset()``.
+        """
         if self._world is None:
             raise EpisodeOver(f"state() called before reset() on {self.NAME}")
         poses = self.agent_poses()
@@ -452,7 +545,18 @@ class ArenaEnv(ParallelEnv):
 
     def ground_truth(self, frame: str = "world", reference_agent: int = 0) -> np.ndarray:
         """The perception target (classes x 64 x 64, or 64 x 128) in ``frame``; ego frames are
-        centred on ``reference_agent`` (its last pose if it was removed)."""
+        centred on ``reference_agent`` (its last pose if it was removed).
+
+        Args:
+            frame: ``"world"``, ``"ego"`` or ``"ego_forward"``.
+            reference_agent: index of the agent that ego frames are centred on.
+
+        Returns:
+            float32 ``(classes, H, W)`` with the env's ground-truth channels.
+
+        Raises:
+            ValueError: for a reference agent outside ``[0, n_agents - 1]`` or an unknown frame.
+        """
         if not 0 <= reference_agent < self.n_agents:
             raise ValueError(f"reference_agent must be in [0, {self.n_agents - 1}], got "
                              f"{reference_agent!r}")
@@ -466,7 +570,14 @@ class ArenaEnv(ParallelEnv):
 
     def inside_arena(self, points) -> np.ndarray:
         """Whether world points ``(..., 2)`` lie inside the arena's inner walls (square arenas
-        of side ``2 * self.half``; the stadium overrides this)."""
+        of side ``2 * self.half``; the stadium overrides this).
+
+        Args:
+            points: world points ``(..., 2)``.
+
+        Returns:
+            bool ``(...)``.
+        """
         p = np.asarray(points, dtype=np.float64)
         return (np.abs(p) <= self.half + 1e-9).all(axis=-1)
 
@@ -485,7 +596,15 @@ class ArenaEnv(ParallelEnv):
     def action_toward(self, agent: str, direction) -> Any:
         """The action that moves ``agent`` along world ``direction`` (a 2-vector; zero = stop)
         under this env's controller: the nearest compass heading for world agents, turn then
-        go forward for ego agents."""
+        go forward for ego agents.
+
+        Args:
+            agent: one of ``possible_agents``.
+            direction: a world 2-vector; its length does not matter, zero means stand still.
+
+        Returns:
+            An action of ``action_space(agent)``.
+        """
         dx, dy = float(direction[0]), float(direction[1])
         if self.frame == "world":
             if dx * dx + dy * dy < 1e-12:

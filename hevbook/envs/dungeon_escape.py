@@ -433,6 +433,13 @@ def dungeon_escape_heuristic(env: DungeonEscapeEnv, observations=None) -> dict:
     While the dragon lives, the agent that can reach its path soonest stands in its way and the
     others wait off its path near the door. Once the key lies on the floor, the nearest live
     agent fetches it; the carrier goes to the door.
+
+    Args:
+        env: a :class:`DungeonEscapeEnv` (any frame).
+        observations: ignored (the heuristic reads the env's state).
+
+    Returns:
+        ``{agent: action}`` for every live agent.
     """
     agents = list(env.agents)
     if not agents:

@@ -25,6 +25,12 @@ def heuristic_policy(name: str):
     """A new scripted team policy of env ``name``, as ``policy(env, observations) -> actions``
     (use one per env: some remember the episode so far).
 
+    Args:
+        name: an env name with an entry in :data:`HEURISTICS`.
+
+    Returns:
+        A callable ``policy(env, observations) -> {agent: action}``.
+
     Raises:
         ValueError: for an env without a heuristic.
     """

@@ -149,6 +149,12 @@ def curriculum(stage: int) -> dict:
     """The options of curriculum stage ``stage`` (0 .. 3): few pucks and a large threshold
     first, the paper's hardest setting last.
 
+    Args:
+        stage: an integer in ``0 .. 3``.
+
+    Returns:
+        ``{"min_pucks", "max_pucks", "distance_threshold"}``, to pass as env options.
+
     Raises:
         ValueError: for a stage outside ``0 .. len(CURRICULUM) - 1``.
     """
@@ -162,7 +168,14 @@ def curriculum(stage: int) -> dict:
 
 def stadium_signed_distance(points) -> np.ndarray:
     """Signed distance from points ``(..., 2)`` to the stadium's inner boundary (the ideal
-    curve, not the wall polygon): negative inside, positive outside."""
+    curve, not the wall polygon): negative inside, positive outside.
+
+    Args:
+        points: world points ``(..., 2)``.
+
+    Returns:
+        float64 ``(...)``.
+    """
     p = np.asarray(points, dtype=np.float64)
     dx = p[..., 0] - np.clip(p[..., 0], -HALF_STRAIGHT, HALF_STRAIGHT)
     return np.hypot(dx, p[..., 1]) - CAP_RADIUS
@@ -284,7 +297,14 @@ class PlanarConstructionEnv(ArenaEnv):
 
     def inside_arena(self, points) -> np.ndarray:
         """Whether world points ``(..., 2)`` lie inside the stadium (its wall polygon bulges
-        at most 0.1 beyond the ideal curve)."""
+        at most 0.1 beyond the ideal curve).
+
+        Args:
+            points: world points ``(..., 2)``.
+
+        Returns:
+            bool ``(...)``.
+        """
         return stadium_signed_distance(points) <= 0.1 + 1e-9
 
     def _configure(self):
@@ -424,7 +444,8 @@ class PlanarConstructionEnv(ArenaEnv):
     # -- for heuristics, cameras and renderers ----------------------------------------------
     def puck_positions(self) -> np.ndarray:
         """``(n_pucks, 2)`` centres of the pucks (placed ones included), read once per
-        decision like :meth:`agent_poses` (the rules, the grids and a heuristic share it)."""
+        decision like :meth:`~hevbook.envs.base.ArenaEnv.agent_poses` (the rules, the grids and a
+        heuristic share it)."""
         key = (self._world, self.num_steps)
         if getattr(self, "_puck_key", None) != key:
             self._puck_key = key
@@ -432,7 +453,14 @@ class PlanarConstructionEnv(ArenaEnv):
         return self._puck_xy.copy()
 
     def nearest_targets(self, points=None) -> np.ndarray:
-        """The nearest target point to each of ``points`` ``(n, 2)`` (default: the pucks)."""
+        """The nearest target point to each of ``points`` ``(n, 2)`` (default: the pucks).
+
+        Args:
+            points: world points ``(n, 2)``, or ``None`` for the pucks' positions.
+
+        Returns:
+            float64 ``(n, 2)``.
+        """
         points = self.puck_positions() if points is None else np.asarray(points, float)
         d2 = ((points[:, None, :] - self.targets[None]) ** 2).sum(-1)
         return self.targets[d2.argmin(axis=1)]

@@ -23,6 +23,7 @@ class RandomPolicy:
         self.rng = np.random.default_rng(seed)
 
     def __call__(self, env, observations) -> dict:
+        """Actions for the live agents of ``env`` (``observations`` are not read)."""
         space = env.action_space(env.possible_agents[0])
         if env.frame == "world":
             acts = self.rng.integers(0, 3, size=(len(env.agents), 2))
@@ -61,6 +62,7 @@ def run_episode(env, policy, seed: int | None = None, record: bool = False,
         policy: ``policy(env, observations) -> actions``.
         seed: the episode's seed.
         record: keep a top-down image every ``frame_stride`` decisions.
+        frame_stride: with ``record``, keep every n-th frame (and always the last).
         max_steps: stop early after this many decisions (the env's own limit still applies).
 
     Returns:
@@ -89,7 +91,17 @@ def run_episode(env, policy, seed: int | None = None, record: bool = False,
 
 
 def evaluate_policy(env, policy, seeds) -> dict:
-    """Mean return, length and success rate of ``policy`` over episodes with the given seeds."""
+    """Mean return, length and success rate of ``policy`` over episodes with the given seeds.
+
+    Args:
+        env: an hevbook env.
+        policy: ``policy(env, observations) -> actions``.
+        seeds: one seed per episode.
+
+    Returns:
+        ``{"return", "length", "success", "episodes"}``: the means over the episodes and their
+        number.
+    """
     results = [run_episode(env, policy, seed=int(s)) for s in seeds]
     return {
         "return": float(np.mean([r.episode_return for r in results])),

@@ -81,7 +81,17 @@ class PinholeCamera:
 
     def project(self, points_cam) -> np.ndarray:
         """Pixel coordinates ``(..., 2)`` of camera-frame points ``(..., 3)``; points with
-        ``z <= 0`` (at or behind the optical centre) give ``nan``."""
+        ``z <= 0`` (at or behind the optical centre) give ``nan``.
+
+        Args:
+            points_cam: camera-frame points ``(..., 3)`` (x right, y down, z forward).
+
+        Returns:
+            float64 ``(..., 2)`` pixel coordinates ``(u, v)``.
+
+        Raises:
+            ValueError: when the last axis is not of length 3.
+        """
         p = np.asarray(points_cam, dtype=np.float64)
         if p.shape[-1] != 3:
             raise ValueError(f"points_cam must have shape (..., 3), got {p.shape}")
@@ -98,7 +108,15 @@ class PinholeCamera:
 def camera_to_body(yaw_deg: float, pitch_deg: float = 0.0) -> np.ndarray:
     """The rotation camera-to-body of one camera yawed left by ``yaw_deg`` and tilted down by
     ``pitch_deg``: its columns are the camera's x (right), y (down) and z (forward) axes in the
-    body frame."""
+    body frame.
+
+    Args:
+        yaw_deg: yaw from the agent's heading, degrees, left positive.
+        pitch_deg: downward tilt, degrees.
+
+    Returns:
+        float64 ``(3, 3)`` ``R_cb``.
+    """
     yaw, pitch = math.radians(yaw_deg), math.radians(pitch_deg)
     forward = np.array([math.cos(yaw) * math.cos(pitch), math.sin(yaw) * math.cos(pitch),
                         -math.sin(pitch)])
@@ -110,6 +128,13 @@ def camera_to_body(yaw_deg: float, pitch_deg: float = 0.0) -> np.ndarray:
 def look_at(eye, target) -> tuple[np.ndarray, np.ndarray]:
     """Extrinsics ``(R_wc, t_wc)`` of a camera at world point ``eye`` looking at ``target``
     with the image's up as close to world up as possible.
+
+    Args:
+        eye: the camera's centre, a world point ``(x, y, z)``.
+        target: the world point it looks at.
+
+    Returns:
+        ``(R_wc (3, 3), t_wc (3,))`` with ``x_cam = R_wc @ X + t_wc``.
 
     Raises:
         ValueError: when ``eye`` and ``target`` coincide or the view is straight up or down.
@@ -167,7 +192,18 @@ class CameraRig:
     @classmethod
     def for_env(cls, env, image_size=None) -> "CameraRig":
         """The rig of ``env``'s agents from its options (``camera_yaws``, ``camera_height``,
-        ``camera_hfov``) at ``image_size`` ``(width, height)`` (default: the profile's)."""
+        ``camera_hfov``) at ``image_size`` ``(width, height)`` (default: the profile's).
+
+        Args:
+            env: an hevbook env.
+            image_size: ``(width, height)`` in pixels, or ``None`` for the active profile's.
+
+        Returns:
+            A :class:`CameraRig`.
+
+        Raises:
+            ValueError: for an ``image_size`` that is not ``(width, height)`` or a bad camera.
+        """
         if image_size is None:
             from ..profiles import get_profile
             image_size = get_profile().image_size
@@ -187,7 +223,14 @@ class CameraRig:
 
     def world_to_camera(self, agent_pose) -> tuple[np.ndarray, np.ndarray]:
         """Extrinsics of every camera for an agent at ``agent_pose`` ``(x, y, heading)``
-        (radians): ``R_wc (n, 3, 3)`` and ``t_wc (n, 3)`` with ``x_cam = R_wc @ X + t_wc``."""
+        (radians): ``R_wc (n, 3, 3)`` and ``t_wc (n, 3)`` with ``x_cam = R_wc @ X + t_wc``.
+
+        Args:
+            agent_pose: ``(x, y, heading)``, world coordinates and radians.
+
+        Returns:
+            ``(R_wc, t_wc)``, one row per camera of the rig.
+        """
         x, y, heading = (float(v) for v in np.asarray(agent_pose, dtype=np.float64)[:3])
         c, s = math.cos(heading), math.sin(heading)
         R_bw = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # body -> world
@@ -202,7 +245,14 @@ class CameraRig:
 
 
 def arena_extent(env) -> tuple[np.ndarray, np.ndarray]:
-    """``(lo, hi)`` world ``(x, y)`` corners of the box around every footprint of ``env``."""
+    """``(lo, hi)`` world ``(x, y)`` corners of the box around every footprint of ``env``.
+
+    Args:
+        env: an hevbook env (reset, so that its footprints exist).
+
+    Returns:
+        ``(lo, hi)``, float64 ``(2,)`` each.
+    """
     from .raster import _extent
     fp = env.footprints()
     return _extent(fp.box_center, fp.box_half, fp.box_angle, fp.disc_center, fp.disc_radius)
@@ -215,8 +265,17 @@ def debug_camera(env, image_size=(640, 360), hfov_deg: float = 60.0,
     east; -90: from the south, so north is up in the image), as close as it can while the whole
     arena stays in view.
 
+    Args:
+        env: an hevbook env (reset, so that its footprints exist).
+        image_size: ``(width, height)`` in pixels.
+        hfov_deg: horizontal field of view, degrees.
+        elevation_deg: how far above the horizon the camera looks down, degrees.
+        azimuth_deg: the compass direction the camera looks from, degrees counter-clockwise
+            from east.
+        margin: the free border around the arena, a fraction of the image size.
+
     Returns:
-        ``(camera, R_wc, t_wc)`` for :meth:`SceneRenderer.render_view`.
+        ``(camera, R_wc, t_wc)`` for :meth:`~hevbook.render.raster.SceneRenderer.render_view`.
 
     Raises:
         ValueError: for an elevation outside (5, 85) degrees or a bad image size or field of view.

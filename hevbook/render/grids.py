@@ -23,6 +23,14 @@ def grid_rgb(grid: np.ndarray, channel_names, cell_px: int = 1) -> np.ndarray:
     Channels are painted in order, later ones on top; a cell's colour fades towards the
     background with the channel's value (so blocks of size 1, 2, 3 show as three shades).
 
+    Args:
+        grid: ``(C, H, W)`` values in [0, 1].
+        channel_names: one name per channel (colours from :data:`CHANNEL_COLORS`).
+        cell_px: pixels per cell side.
+
+    Returns:
+        uint8 ``(H * cell_px, W * cell_px, 3)``.
+
     Raises:
         ValueError: when the number of names differs from the number of channels.
     """

@@ -1,7 +1,7 @@
 """A software renderer of the agents' camera views (numpy and OpenCV, one core).
 
-Every call builds a 3D scene from the 2D world the env describes (:meth:`ArenaEnv.footprints`,
-``KIND_HEIGHTS``), then draws it for each camera:
+Every call builds a 3D scene from the 2D world the env describes
+(:meth:`~hevbook.envs.base.ArenaEnv.footprints`, ``KIND_HEIGHTS``), then draws it for each camera:
 
 * **Sky and floor.** The image starts as sky. A ground plane reaching far beyond the arena is
   drawn first, then the arena's floor in ``KIND_COLORS["floor"]`` (Planar Construction: its two
@@ -134,7 +134,16 @@ class _FaceGroups:
 
 class Scene:
     """The 3D scene of one instant: faces grouped by vertex count, and the 2D footprint of
-    every object for the drawing order. Built by :meth:`SceneRenderer.scene`."""
+    every object for the drawing order. Built by :meth:`SceneRenderer.scene`.
+
+    Args:
+        groups: the faces, one ``(verts, normals, color, bg, obj)`` group per vertex count.
+        obj_center: ``(n, 2)`` centre of every object's footprint.
+        obj_half: ``(n, 2)`` half extents of the box footprints.
+        obj_angle: ``(n,)`` angle of the box footprints, radians.
+        obj_radius: ``(n,)`` radius of the disc footprints, 0 for boxes.
+        obj_agent: ``(n,)`` the agent's index for parts of an agent, else -1.
+    """
 
     def __init__(self, groups, obj_center, obj_half, obj_angle, obj_radius, obj_agent):
         self.groups = groups
@@ -148,7 +157,14 @@ class Scene:
         return sum(len(g[0]) for g in self.groups)
 
     def distances(self, point2d) -> np.ndarray:
-        """2D distance from ``point2d`` to every object's footprint."""
+        """2D distance from ``point2d`` to every object's footprint.
+
+        Args:
+            point2d: a world point ``(x, y)``.
+
+        Returns:
+            float64 ``(n,)``, 0 inside a footprint.
+        """
         d = point2d - self.obj_center
         u = np.abs(self.obj_cos * d[:, 0] + self.obj_sin * d[:, 1])
         v = np.abs(-self.obj_sin * d[:, 0] + self.obj_cos * d[:, 1])
@@ -159,7 +175,14 @@ class Scene:
 
 
 def build_scene(env) -> Scene:
-    """The 3D scene of ``env``'s current state (see the module docstring)."""
+    """The 3D scene of ``env``'s current state (see the module docstring).
+
+    Args:
+        env: an hevbook env (reset).
+
+    Returns:
+        A :class:`Scene`.
+    """
     fp = env.footprints()
     heights = getattr(env, "KIND_HEIGHTS", {})
     kinds = fp.kinds
@@ -313,7 +336,19 @@ def _clip_near(poly: np.ndarray) -> np.ndarray:
 def render_scene(scene: Scene, camera: PinholeCamera, R_wc, t_wc, exclude_agent=None,
                  out=None) -> np.ndarray:
     """Draw ``scene`` for one camera with extrinsics ``R_wc, t_wc``: an ``(H, W, 3)`` uint8 RGB
-    image (written into ``out`` when given). Objects of agent ``exclude_agent`` are left out."""
+    image (written into ``out`` when given). Objects of agent ``exclude_agent`` are left out.
+
+    Args:
+        scene: from :func:`build_scene`.
+        camera: the :class:`~hevbook.render.camera.PinholeCamera`.
+        R_wc: world-to-camera rotation ``(3, 3)``.
+        t_wc: world-to-camera translation ``(3,)``.
+        exclude_agent: an agent's index (its own body is not drawn), or ``None``.
+        out: a uint8 ``(H, W, 3)`` array to draw into, or ``None``.
+
+    Returns:
+        uint8 ``(H, W, 3)`` (``out`` when given).
+    """
     W, H = camera.width, camera.height
     fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
     R = np.asarray(R_wc, dtype=np.float64)
@@ -375,8 +410,11 @@ class SceneRenderer:
         env: a reset hevbook env (or any object with ``footprints()``, ``KIND_HEIGHTS``,
             ``agent_poses()``, ``_alive``, ``possible_agents`` and, without ``rig``, the camera
             options).
-        rig: the agents' :class:`CameraRig`; default ``CameraRig.for_env(env)`` at the
-            profile's image size.
+        rig: the agents' :class:`~hevbook.render.camera.CameraRig`; default
+            ``CameraRig.for_env(env)`` at the profile's image size.
+
+    Raises:
+        ValueError: when ``rig`` is not a :class:`~hevbook.render.camera.CameraRig`.
 
     Example::
 
@@ -410,6 +448,12 @@ class SceneRenderer:
         """``(n_cameras, H, W, 3)`` uint8 images of agent ``i``'s cameras (its last pose if it
         was removed).
 
+        Args:
+            i: the agent's index in ``env.possible_agents``.
+
+        Returns:
+            uint8 ``(n_cameras, H, W, 3)``.
+
         Raises:
             ValueError: for an index outside the env's agents.
         """
@@ -430,8 +474,20 @@ class SceneRenderer:
         return images
 
     def render_view(self, camera: PinholeCamera, R_wc, t_wc) -> np.ndarray:
-        """``(H, W, 3)`` uint8 image of any camera (for example :func:`debug_camera`'s), with
-        every agent drawn."""
+        """``(H, W, 3)`` uint8 image of any camera (for example
+        :func:`~hevbook.render.camera.debug_camera`'s), with every agent drawn.
+
+        Args:
+            camera: the :class:`~hevbook.render.camera.PinholeCamera`.
+            R_wc: world-to-camera rotation ``(3, 3)``.
+            t_wc: world-to-camera translation ``(3,)``.
+
+        Returns:
+            uint8 ``(H, W, 3)``.
+
+        Raises:
+            ValueError: when ``camera`` is not a ``PinholeCamera``.
+        """
         if not isinstance(camera, PinholeCamera):
             raise ValueError(f"camera must be a PinholeCamera, got {camera!r}")
         return render_scene(self.scene(), camera, R_wc, t_wc)
@@ -440,7 +496,16 @@ class SceneRenderer:
 def shade_mask(image: np.ndarray, rgb, tol: float = 10.0) -> np.ndarray:
     """Which pixels of an ``(H, W, 3)`` image show the colour ``rgb`` at some shade (the
     renderer darkens side faces to 55-100 % of a colour): ``(H, W)`` bool, for checking what a
-    camera sees."""
+    camera sees.
+
+    Args:
+        image: uint8 (or float) ``(H, W, 3)`` RGB.
+        rgb: the full colour ``(r, g, b)``, 0-255.
+        tol: the largest difference per channel from the shaded colour.
+
+    Returns:
+        bool ``(H, W)``.
+    """
     base = np.asarray(rgb, dtype=np.float64)
     px = np.asarray(image, dtype=np.float64).reshape(-1, 3)
     s = px @ base / (base @ base)

@@ -80,6 +80,11 @@ class Footprints:
     ``box_angle (N,)``, ``box_kind (N,)`` indices into ``kinds``, ``box_agent (N,)`` the agent's
     index for footprints of kind ``"agent"`` and -1 for every other kind. Discs: ``disc_center (M, 2)``, ``disc_radius (M,)``, ``disc_kind (M,)``,
     ``disc_agent (M,)``.
+
+    Args:
+        kinds: the kind names that ``box_kind`` and ``disc_kind`` index.
+        box_center, box_half, box_angle, box_kind, box_agent: the boxes (default: none).
+        disc_center, disc_radius, disc_kind, disc_agent: the discs (default: none).
     """
 
     kinds: tuple
@@ -96,7 +101,19 @@ class Footprints:
     @classmethod
     def build(cls, kinds, boxes=(), discs=()) -> "Footprints":
         """Footprints from lists of boxes ``(kind, (x, y), (w, h), angle[, agent])`` and discs
-        ``(kind, (x, y), radius[, agent])``; handy in tests and figures."""
+        ``(kind, (x, y), radius[, agent])``; handy in tests and figures.
+
+        Args:
+            kinds: the kind names, in channel order.
+            boxes: ``(kind, (x, y), (w, h), angle[, agent])`` tuples; ``agent`` defaults to -1.
+            discs: ``(kind, (x, y), radius[, agent])`` tuples; ``agent`` defaults to -1.
+
+        Returns:
+            A :class:`Footprints`.
+
+        Raises:
+            KeyError: for a kind not in ``kinds``.
+        """
         kinds = tuple(kinds)
         kind_index = {k: i for i, k in enumerate(kinds)}
         b = [(kind_index[k], *c, w / 2, h / 2, a, (rest[0] if rest else -1))
@@ -110,7 +127,14 @@ class Footprints:
 
     @staticmethod
     def concat(parts: list["Footprints"]) -> "Footprints":
-        """Join footprints that share the same ``kinds``."""
+        """Join footprints that share the same ``kinds``.
+
+        Args:
+            parts: one or more :class:`Footprints` with equal ``kinds``.
+
+        Returns:
+            A :class:`Footprints` with the boxes and discs of every part, in order.
+        """
         kinds = parts[0].kinds
         cat = np.concatenate
         return Footprints(kinds, *(cat([getattr(p, name) for p in parts]) for name in (
@@ -299,7 +323,7 @@ class GridSensor:
         cell_size: side of one cell in world units.
         channels: the channels, in order (see :class:`Channel`).
         kinds: every footprint kind the scene may contain, in the order of
-            :attr:`Footprints.kinds`.
+            the ``kinds`` of :class:`Footprints`.
         center: the world-frame grid's centre (the arena's centre); ignored by ego frames.
         forward_offset: how far ahead of the agent the ego-forward grid's centre lies, in world
             units; default 0.4 of the grid's length, so the agent sits a tenth of the length
@@ -388,7 +412,15 @@ class GridSensor:
         return (self.n_channels, *self.shape)
 
     def poses(self, agent_poses: np.ndarray) -> np.ndarray:
-        """The grid pose ``(x, y, theta)`` for each agent pose ``(x, y, heading)``."""
+        """The grid pose ``(x, y, theta)`` for each agent pose ``(x, y, heading)``.
+
+        Args:
+            agent_poses: ``(n, 3)`` (or ``(3,)``) agent poses, world coordinates and radians.
+
+        Returns:
+            ``(n, 3)`` grid poses: the arena's centre facing north in the world frame, the agent's
+            pose (moved forward by the ego-forward offset) in the ego frames.
+        """
         agent_poses = np.asarray(agent_poses, dtype=np.float64).reshape(-1, 3)
         if self.frame == "world":
             pose = np.array([self.center[0], self.center[1], np.pi / 2])
@@ -400,7 +432,14 @@ class GridSensor:
         return poses
 
     def cell_centers(self, pose) -> np.ndarray:
-        """World coordinates ``(H, W, 2)`` of the cell centres of a grid at ``pose``."""
+        """World coordinates ``(H, W, 2)`` of the cell centres of a grid at ``pose``.
+
+        Args:
+            pose: a grid pose ``(x, y, theta)`` (see :meth:`poses`).
+
+        Returns:
+            ``(H, W, 2)`` world ``(x, y)`` of every cell centre.
+        """
         x, y, th = pose
         H, W = self.shape
         right = (np.arange(W) + 0.5 - W / 2) * self.cell_size
@@ -412,6 +451,10 @@ class GridSensor:
     def cell_of(self, points, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The cell that each world point ``(..., 2)`` falls in, for a grid at ``pose``: the
         inverse of :meth:`cell_centers`.
+
+        Args:
+            points: world points ``(..., 2)``.
+            pose: a grid pose ``(x, y, theta)`` (see :meth:`poses`).
 
         Returns:
             ``(row, col, inside)``: indices clipped into the grid, and whether the point lies
@@ -442,6 +485,9 @@ class GridSensor:
 
         Returns:
             ``(len(observers), C, H, W)`` float32.
+
+        Raises:
+            ValueError: when the footprints' kinds differ from the sensor's.
         """
         if footprints.kinds != self.kinds:
             raise ValueError(f"footprint kinds {footprints.kinds} differ from the sensor's "

@@ -70,11 +70,20 @@ class PhysicsWorld:
                              | pymunk.batch.BodyFields.POSITION)
 
     def body_poses(self, ids: np.ndarray) -> np.ndarray:
-        """``(len(ids), 3)`` poses ``(x, y, angle)`` of the bodies with these ``Body.id``s.
+        """``(len(ids), 3)`` poses ``(x, y, angle)`` of the bodies with these ``Body.id`` values.
 
         All bodies are read in one batch call (much cheaper than a property read per body),
         once per physics step and layout; the rows of a set of ids are remembered while no body
         is added or removed.
+
+        Args:
+            ids: int64 array of ``pymunk.Body.id`` values.
+
+        Returns:
+            float64 ``(len(ids), 3)``.
+
+        Raises:
+            ValueError: when some of the bodies are not in the space.
         """
         if self._batch_key != (self.steps, self.layout_version):
             buf = self._buffer
@@ -121,7 +130,19 @@ class PhysicsWorld:
     # -- bodies -----------------------------------------------------------------------------
     def add_static_box(self, center, size, angle: float = 0.0, collision_type: int = CT_WALL,
                        sensor: bool = False, friction: float = 0.5) -> pymunk.Shape:
-        """A fixed rectangle (wall, door, tombstone, goal trigger) attached to the floor."""
+        """A fixed rectangle (wall, door, tombstone, goal trigger) attached to the floor.
+
+        Args:
+            center: ``(x, y)`` of its centre.
+            size: ``(w, h)`` before rotation.
+            angle: rotation about its centre, radians.
+            collision_type: the pymunk collision type (``CT_WALL``, ``CT_GOAL``, ...).
+            sensor: a trigger that reports contacts but does not collide.
+            friction: the shape's friction coefficient.
+
+        Returns:
+            The ``pymunk.Poly`` added to the space.
+        """
         w, h = size
         c, s = math.cos(angle), math.sin(angle)
         corners = [(-w / 2, -h / 2), (w / 2, -h / 2), (w / 2, h / 2), (-w / 2, h / 2)]
@@ -135,7 +156,17 @@ class PhysicsWorld:
 
     def add_static_disc(self, center, radius: float, collision_type: int = CT_OBSTACLE,
                         sensor: bool = False) -> pymunk.Shape:
-        """A fixed disc (pillar) attached to the floor."""
+        """A fixed disc (pillar) attached to the floor.
+
+        Args:
+            center: ``(x, y)`` of its centre.
+            radius: its radius.
+            collision_type: the pymunk collision type.
+            sensor: a trigger that reports contacts but does not collide.
+
+        Returns:
+            The ``pymunk.Circle`` added to the space.
+        """
         shape = pymunk.Circle(self.floor, radius, offset=tuple(center))
         shape.collision_type = collision_type
         shape.sensor = sensor
@@ -209,7 +240,16 @@ class PhysicsWorld:
         return body, control
 
     def add_kinematic_box(self, position, size: float, collision_type: int) -> pymunk.Body:
-        """A body that moves at the velocity it is given and pushes whatever it meets (dragon)."""
+        """A body that moves at the velocity it is given and pushes whatever it meets (dragon).
+
+        Args:
+            position: ``(x, y)`` of its centre.
+            size: side of the square.
+            collision_type: the pymunk collision type.
+
+        Returns:
+            The kinematic ``pymunk.Body`` added to the space.
+        """
         body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
         body.position = tuple(position)
         shape = pymunk.Poly.create_box(body, (size, size))
@@ -222,14 +262,23 @@ class PhysicsWorld:
         """Remove a body with its shapes and every constraint of the space that holds it.
 
         (pymunk keeps listing a constraint on a body after it left the space with the other
-        body, so only constraints still in the space are removed.)"""
+        body, so only constraints still in the space are removed.)
+
+        Args:
+            body: a body in the space.
+        """
         in_space = set(self.space.constraints)
         items = list(body.shapes) + [c for c in body.constraints if c in in_space]
         self.space.remove(*items, body)
         self.layout_version += 1
 
     def step(self, substeps: int = SUBSTEPS, dt: float = PHYSICS_DT) -> None:
-        """Advance the physics by ``substeps`` steps of ``dt`` seconds."""
+        """Advance the physics by ``substeps`` steps of ``dt`` seconds.
+
+        Args:
+            substeps: number of physics steps (one decision is :data:`SUBSTEPS`).
+            dt: seconds per physics step.
+        """
         step = self.space.step
         for _ in range(substeps):
             step(dt)
@@ -237,7 +286,14 @@ class PhysicsWorld:
 
 
 def rotation(k_quarter_turns: int) -> np.ndarray:
-    """The 2x2 matrix of a rotation by ``k`` quarter turns counter-clockwise (exact integers)."""
+    """The 2x2 matrix of a rotation by ``k`` quarter turns counter-clockwise (exact integers).
+
+    Args:
+        k_quarter_turns: any integer; taken modulo 4.
+
+    Returns:
+        float64 ``(2, 2)``.
+    """
     k = k_quarter_turns % 4
     c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][k]
     return np.array([[c, -s], [s, c]], dtype=np.float64)
@@ -245,14 +301,31 @@ def rotation(k_quarter_turns: int) -> np.ndarray:
 
 def rotated_box(center, size, quarter_turns: int) -> tuple[tuple, tuple]:
     """An axis-aligned box ``(center, (w, h))`` of a canonical layout, turned by ``k`` quarter
-    turns about the origin (it stays axis-aligned)."""
+    turns about the origin (it stays axis-aligned).
+
+    Args:
+        center: ``(x, y)`` of the box in the canonical layout.
+        size: ``(w, h)`` of the box.
+        quarter_turns: counter-clockwise quarter turns.
+
+    Returns:
+        ``((x, y), (w, h))`` of the turned box.
+    """
     c = rotation(quarter_turns) @ np.asarray(center, dtype=np.float64)
     w, h = size
     return (float(c[0]), float(c[1])), ((h, w) if quarter_turns % 2 else (w, h))
 
 
 def square_walls(half: float, thickness: float) -> list[tuple[tuple, tuple]]:
-    """The four walls ``(center, (w, h))`` just outside a square arena ``[-half, half]^2``."""
+    """The four walls ``(center, (w, h))`` just outside a square arena ``[-half, half]^2``.
+
+    Args:
+        half: half the side of the arena's inside.
+        thickness: the walls' thickness.
+
+    Returns:
+        Four ``((x, y), (w, h))``: north, south, east, west.
+    """
     t = thickness
     return [((0.0, half + t / 2), (2 * half + 2 * t, t)),
             ((0.0, -half - t / 2), (2 * half + 2 * t, t)),
