@@ -149,6 +149,16 @@ def _bench_all(args) -> int:
     return 0
 
 
+def _add_env_frame_filters(parser: argparse.ArgumentParser) -> None:
+    """The ``--env`` and ``--frame`` options that narrow a verb to some envs and frames."""
+    import hevbook
+
+    parser.add_argument("--env", action="append", choices=list(hevbook.ENV_NAMES),
+                        help="only this env (repeatable)")
+    parser.add_argument("--frame", action="append", choices=list(hevbook.FRAMES),
+                        help="only this frame (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     import hevbook
 
@@ -167,10 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "hevbook baselines --episodes 20 --frame world")
     p.add_argument("--episodes", type=int, default=10, help="episodes per policy (default 10)")
     p.add_argument("--seed", type=int, default=1000, help="first episode seed (default 1000)")
-    p.add_argument("--env", action="append", choices=list(hevbook.ENV_NAMES),
-                   help="only this env (repeatable)")
-    p.add_argument("--frame", action="append", choices=list(hevbook.FRAMES),
-                   help="only this frame (repeatable)")
+    _add_env_frame_filters(p)
     p.set_defaults(func=_cmd_baselines)
     p = sub.add_parser("bench", help="run a benchmark (envs, render, or all of them)",
                        description="Measure throughput: envs beside a peer in the same run, "
@@ -184,10 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="env steps per measurement (default: the profile's bench_steps for "
                    "envs, 100 rendered states for render; with all, the size of each one)")
     p.add_argument("--repeats", type=int, default=3, help="measurements per row; best is kept")
-    p.add_argument("--env", action="append", choices=list(hevbook.ENV_NAMES),
-                   help="only this env (repeatable)")
-    p.add_argument("--frame", action="append", choices=list(hevbook.FRAMES),
-                   help="only this frame (repeatable)")
+    _add_env_frame_filters(p)
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.set_defaults(func=_cmd_bench)
     from .data.recorder import DEFAULT_SAMPLES_PER_SHARD
