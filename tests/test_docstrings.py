@@ -37,6 +37,7 @@ MODULES = [
     "hevbook.profiles",
     "hevbook.sim.world",
     "hevbook.bench",
+    "hevbook.marl.stats",
 ]
 #: single callables checked outside the modules above.
 EXTRA = [("hevbook.cli", "main")]
