@@ -161,11 +161,13 @@ class ArenaEnv(ParallelEnv):
     GT_CHANNELS: tuple[Channel, ...] = ()
     RL_GRID = (32, 32)
     GT_GRID = (64, 64)
+    # The defaults are the 1 x 1 cube agent of Push Block and Dungeon Escape (REFERENCE.md
+    # section 2); Planar Construction overrides them for its disc agents.
     AGENT_SHAPE = "box"
     AGENT_SIZE = 1.0  # side of a box agent or radius of a disc agent
     AGENT_MASS = 10.0
-    AGENT_SPEED = 5.0
-    AGENT_PUSH = 250.0
+    AGENT_SPEED = 5.0  # u/s, design
+    AGENT_PUSH = 400.0  # N, design: full speed within one decision when nothing is in the way
     #: height of each footprint kind for the cameras (0: painted on the floor)
     KIND_HEIGHTS: dict[str, float] = {}
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / (SUBSTEPS * PHYSICS_DT))),

@@ -93,7 +93,6 @@ TOMBSTONE_SIZE = 1.0  # design: the removed agent's 1 x 1 footprint
 #: standing frame; the key small and low; the dragon as high as it is wide
 KIND_HEIGHTS = {"wall": 1.5, "door": 2.0, "portal": 2.0, "pillar": 2.0, "tombstone": 0.8,
                 "key": 0.4, "dragon": 1.5, "agent": 1.0}
-AGENT_PUSH = 400.0  # N; as Push Block, so the agents are the same in both tasks
 SPAWN_HALF = ARENA_SIZE / 4  # spawn square 12.5 x 12.5 around the centre (REFERENCE.md section 4)
 SPAWN_CLEARANCE = 2.5  # half side of the 5 x 5 box that must be clear (REFERENCE.md section 4)
 RL_CELLS = 32
@@ -146,11 +145,6 @@ class DungeonEscapeEnv(ArenaEnv):
                    Channel("agent"))
     RL_GRID = (RL_CELLS, RL_CELLS)
     GT_GRID = (GT_CELLS, GT_CELLS)
-    AGENT_SHAPE = "box"
-    AGENT_SIZE = 1.0
-    AGENT_MASS = 10.0
-    AGENT_SPEED = 5.0
-    AGENT_PUSH = AGENT_PUSH
     KIND_HEIGHTS = KIND_HEIGHTS
 
     def _configure(self):

@@ -48,7 +48,7 @@ GOAL_DEPTH = 4.3  # depth of the goal strip along one wall
 WALL_THICKNESS = 1.0  # design: thick enough that nothing tunnels through at these speeds
 BLOCK_SIZES = (1, 2, 3)
 BLOCK_MASS = {1: 10.0, 2: 100.0, 3: 150.0}  # REFERENCE.md section 3
-AGENT_PUSH = 400.0  # N; design: reaches 5 u/s within one decision when free
+AGENT_PUSH = ArenaEnv.AGENT_PUSH  # N; the cube agent's push, the unit of block friction
 #: floor friction of a size-k block in units of one agent's push: k - 1 agents cannot move it.
 BLOCK_FRICTION_IN_PUSHES = {k: k - 0.5 for k in BLOCK_SIZES}
 BLOCK_HEIGHT = 0.75  # for the cameras (REFERENCE.md section 3)
@@ -100,11 +100,6 @@ class PushBlockEnv(ArenaEnv):
                    Channel("block", {"block1": 1.0, "block2": 1.0, "block3": 1.0}))
     RL_GRID = (RL_CELLS, RL_CELLS)
     GT_GRID = (GT_CELLS, GT_CELLS)
-    AGENT_SHAPE = "box"
-    AGENT_SIZE = 1.0
-    AGENT_MASS = 10.0
-    AGENT_SPEED = 5.0
-    AGENT_PUSH = AGENT_PUSH
     KIND_HEIGHTS = {"wall": WALL_HEIGHT, "goal": 0.0, "block1": BLOCK_HEIGHT,
                     "block2": BLOCK_HEIGHT, "block3": BLOCK_HEIGHT, "agent": AGENT_HEIGHT}
 
