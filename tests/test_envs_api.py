@@ -104,7 +104,7 @@ def test_unknown_names_are_refused_with_what_is_allowed():
         hevbook.make_env("push_block", render_mode="human")
     with pytest.raises(ValueError, match=r"unknown option 'agents'.*allowed: \[.*'n_agents'"):
         hevbook.make_env("push_block", agents=3)
-    with pytest.raises(ValueError, match=r"unknown preset 'huge'.*allowed: \['small'\]"):
+    with pytest.raises(ValueError, match=r"unknown preset 'huge'.*allowed: \['book', 'small'\]"):
         hevbook.make_env("push_block", preset="huge")
 
 

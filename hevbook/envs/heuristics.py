@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from .dungeon_escape import dungeon_escape_heuristic
 from .planar_construction import planar_construction_heuristic
-from .push_block import PushBlockHeuristic
+from .push_block import PushBlockHeuristic, push_block_constant_policy
 
 #: env name -> a factory of its team policy (a class for policies that keep a memory).
 HEURISTICS = {
@@ -37,3 +37,30 @@ def heuristic_policy(name: str):
     if name not in HEURISTICS:
         raise ValueError(f"no heuristic for env {name!r}; allowed: {sorted(HEURISTICS)}")
     return HEURISTICS[name]()
+
+
+#: env name -> its constant policy: the same simple move every decision, no planning.
+CONSTANT_POLICIES = {
+    "push_block": push_block_constant_policy,
+}
+
+
+def constant_policy(name: str):
+    """The constant team policy of env ``name``: every agent pushes towards the goal, always.
+
+    Random agents are too weak a bar for a learning claim; this one shows what a team gets
+    without looking at the blocks.
+
+    Args:
+        name: an env name with an entry in :data:`CONSTANT_POLICIES`.
+
+    Returns:
+        A callable ``policy(env, observations) -> {agent: action}``.
+
+    Raises:
+        ValueError: for an env without a constant policy.
+    """
+    if name not in CONSTANT_POLICIES:
+        raise ValueError(f"no constant policy for env {name!r}; allowed: "
+                         f"{sorted(CONSTANT_POLICIES)}")
+    return CONSTANT_POLICIES[name]

@@ -5,7 +5,7 @@ Import               ``hevbook.make_env("push_block", frame=...)``
 Agents               3 (``agent_0`` .. ``agent_2``), 1 x 1 boxes
 Action space         ``world``: ``MultiDiscrete([3, 3])``; ``ego``, ``ego_forward``: ``Discrete(7)``
 Observation          ``Box(0, 1, (5, 32, 32), float32)``: self, allies, block (size / 3), goal,
-                     wall; cells of 0.8 (the arena plus a margin)
+                     wall; cells of 0.8 (the arena plus a margin; ``grid_cells`` a side)
 State                ``Box(0, 1, (4, 32, 32), float32)``: agent, block, goal, wall (world frame)
 Ground truth         agent, goal, block at 64 x 64 cells of 0.4 (REFERENCE.md section 6)
 ===================  ==========================================================================
@@ -28,7 +28,7 @@ episode of doing nothing scores -0.5. Every agent's reward is the group reward.
 after ``max_steps`` decisions (1,000 = 5,000 physics steps, the stock limit).
 
 **Options** (``make_env`` keywords; defaults are the paper's): see :data:`OPTIONS`.
-Presets: ``small``: see :data:`PRESETS`.
+Presets: ``small`` and ``book``: see :data:`PRESETS`.
 
 Version history: v0 (hevbook 0.1.0).
 """
@@ -55,6 +55,7 @@ BLOCK_HEIGHT = 0.75  # for the cameras (REFERENCE.md section 3)
 WALL_HEIGHT = 1.5  # design: above the 1.35 camera, so the walls meet the sky in every view
 AGENT_HEIGHT = 1.0  # a 1 x 1 x 1 cube (REFERENCE.md section 2)
 SPAWN_CLEARANCE = 1.5  # half side of the clearance box (3 x 3) around a spawn point
+GOAL_CLEARANCE = 0.25  # design: the least gap between a new block's corners and the goal strip
 RL_CELLS = 32
 GT_CELLS = 64
 GRID_MARGIN = 1.024  # grids cover the arena plus 2.4 % so the walls show at the edges
@@ -75,6 +76,7 @@ OPTIONS = {
     "goal_depth": Option(GOAL_DEPTH, float_in(1.0, 8.0), "depth of the goal strip"),
     "max_steps": Option(1000, int_in(1, 100_000), "decisions before truncation"),
     "rotate_arena": Option(True, is_bool, "put the goal on a random wall at each reset"),
+    "grid_cells": Option(RL_CELLS, int_in(8, 128), "cells a side of the agents' grids"),
     # two cameras per agent, yawed left and right (REFERENCE.md section 7)
     **camera_options((33.0, -33.0)),
 }
@@ -84,6 +86,11 @@ PRESETS = {
     # A 15 x 15 arena (goal 3 deep) with one block each of sizes 1 and 2: the blocks start close
     # to the goal, an episode is short, and cooperation (the size-2 block) is still needed.
     "small": {"arena_size": 15.0, "goal_depth": 3.0, "block_counts": (1, 1, 0), "max_steps": 300},
+    # The training chapter's task, sized so that a team learns it on a laptop CPU in minutes:
+    # a 13 x 13 arena (the smallest that fits four objects' spawn clearances), 2 agents, two
+    # size-1 blocks, 200 decisions. Random agents almost never deliver a block here.
+    "book": {"arena_size": 13.0, "goal_depth": 3.0, "n_agents": 2, "block_counts": (2, 0, 0),
+             "max_steps": 200},
 }
 
 
@@ -122,7 +129,8 @@ class PushBlockEnv(ArenaEnv):
         self.half = o["arena_size"] / 2
         self.max_steps = o["max_steps"]
         self.time_penalty_per_step = -0.5 / self.max_steps
-        self.rl_cell_size = o["arena_size"] * GRID_MARGIN / RL_CELLS
+        self.RL_GRID = (o["grid_cells"], o["grid_cells"])
+        self.rl_cell_size = o["arena_size"] * GRID_MARGIN / o["grid_cells"]
         self.gt_cell_size = o["arena_size"] * GRID_MARGIN / GT_CELLS
 
     # -- layout -----------------------------------------------------------------------------
@@ -144,7 +152,10 @@ class PushBlockEnv(ArenaEnv):
         sizes = [k for k in BLOCK_SIZES[::-1] for _ in range(o["block_counts"][k - 1])]
         radii = [max(SPAWN_CLEARANCE, k / 2 * math.sqrt(2)) for k in sizes]
         radii += [SPAWN_CLEARANCE] * self.n_agents
-        centers = self._spawn_points(rng, radii, half / 2)
+        # a block never starts touching the goal: its corners stay GOAL_CLEARANCE short of it
+        limits = [half - depth - k / 2 * math.sqrt(2) - GOAL_CLEARANCE for k in sizes]
+        limits += [math.inf] * self.n_agents
+        centers = self._spawn_points(rng, radii, half / 2, self.goal_normal, limits)
         self.blocks = {}  # shape -> (body, size)
         self._block_arrays = None
         for (x, y), size in zip(centers, sizes):
@@ -161,20 +172,27 @@ class PushBlockEnv(ArenaEnv):
             self._bodies[i], self._controls[i] = body, control
 
     @staticmethod
-    def _spawn_points(rng, radii, half_square, tries=2000):
+    def _spawn_points(rng, radii, half_square, normal, limits, tries=500, layouts=200):
         """Centres in ``[-half_square, half_square]^2``, each clear of the others (Chebyshev
-        distance at least the sum of their clearance radii)."""
-        placed = []
-        for r in radii:
-            for _ in range(tries):
-                p = rng.uniform(-half_square, half_square, size=2)
-                if all(max(abs(p[0] - q[0]), abs(p[1] - q[1])) >= r + rq for q, rq in placed):
-                    placed.append((p, r))
+        distance at least the sum of their clearance radii) and each at most ``limits[i]``
+        along ``normal`` (towards the goal). An object that finds no place within ``tries``
+        draws starts the whole layout again, up to ``layouts`` times: early objects can take
+        the room the later ones need."""
+        for _ in range(layouts):
+            placed = []
+            for r, limit in zip(radii, limits):
+                for _ in range(tries):
+                    p = rng.uniform(-half_square, half_square, size=2)
+                    if p @ normal <= limit and all(
+                            max(abs(p[0] - q[0]), abs(p[1] - q[1])) >= r + rq for q, rq in placed):
+                        placed.append((p, r))
+                        break
+                else:
                     break
-            else:
-                raise RuntimeError(f"could not place {len(radii)} objects clear of each other "
-                                   f"in a {2 * half_square} square")
-        return [tuple(p) for p, _ in placed]
+            if len(placed) == len(radii):
+                return [tuple(p) for p, _ in placed]
+        raise RuntimeError(f"could not place {len(radii)} objects clear of each other and of "
+                           f"the goal in a {2 * half_square} square")
 
     def _static_footprints(self):
         boxes = [("wall", c, wh, 0.0) for c, wh in self.walls]
@@ -351,3 +369,20 @@ def _repulsion(p, blocks, target_pos, reach=1.6):
         if gap < reach:
             out += (reach - gap) / reach * d / (dist + 1e-9) * 1.5
     return out
+
+
+def push_block_constant_policy(env, observations=None) -> dict:
+    """Every agent always pushes straight towards the goal wall (along ``env.goal_normal``).
+
+    A stronger bar than random actions: blocks in front of an agent drift into the goal without
+    any planning, so a trained team has to beat this before it has learned anything about the
+    blocks (it knows which wall is the goal, which the agents see in their grids).
+
+    Args:
+        env: a Push Block env.
+        observations: not read.
+
+    Returns:
+        ``{agent: action}`` for the live agents.
+    """
+    return {a: env.action_toward(a, env.goal_normal) for a in env.agents}
