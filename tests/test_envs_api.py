@@ -104,7 +104,8 @@ def test_unknown_names_are_refused_with_what_is_allowed():
         hevbook.make_env("push_block", render_mode="human")
     with pytest.raises(ValueError, match=r"unknown option 'agents'.*allowed: \[.*'n_agents'"):
         hevbook.make_env("push_block", agents=3)
-    with pytest.raises(ValueError, match=r"unknown preset 'huge'.*allowed: \['book', 'small'\]"):
+    with pytest.raises(ValueError, match=r"unknown preset 'huge'.*allowed: \['book', "
+                       r"'book_gap1', 'book_gap2.5', 'small', 'tiny'\]"):
         hevbook.make_env("push_block", preset="huge")
 
 

@@ -108,3 +108,38 @@ def test_small_preset_is_the_same_env_scaled_down():
     obs, _ = env.reset(seed=0)
     assert obs["agent_0"].shape == (5, 32, 32)
     assert env.rl_cell_size == pytest.approx(15.0 * 1.024 / 32)
+
+
+def _block_gaps(env):
+    """The gap between each block's farthest-reaching corner and the goal strip."""
+    edge = env.half - env.options["goal_depth"]
+    gaps = []
+    for pos, angle, size in env.block_states():
+        c, s = abs(np.cos(angle)), abs(np.sin(angle))
+        n = env.goal_normal
+        reach = size / 2 * (c * abs(n[0]) + s * abs(n[1])) + size / 2 * (s * abs(n[0]) +
+                                                                           c * abs(n[1]))
+        gaps.append(edge - (pos @ n + reach))
+    return np.array(gaps)
+
+
+@pytest.mark.parametrize("preset", [None, "book", "small"])
+def test_no_block_starts_touching_the_goal_and_every_layout_places(preset):
+    env = hevbook.make_env("push_block", preset=preset)
+    for seed in range(60):
+        env.reset(seed=seed)  # no RuntimeError: a layout that jams is drawn again whole
+        assert (_block_gaps(env) > 0.2).all(), seed
+
+
+def test_block_goal_gap_puts_blocks_near_the_goal():
+    env = hevbook.make_env("push_block", preset="book_gap1")
+    gaps = []
+    for seed in range(40):
+        env.reset(seed=seed)
+        gaps.extend(_block_gaps(env))
+    gaps = np.array(gaps)
+    # the gap is measured from the circle around the block: a square not turned 45 degrees
+    # reaches less far, by at most (sqrt 2 - 1) / 2 of its side
+    assert (gaps > 0.2).all() and (gaps <= 1.0 + (np.sqrt(2) - 1) / 2 + 1e-6).all()
+    with pytest.raises(ValueError, match=r"block_goal_gap=0.1 .*allowed: None or a number"):
+        hevbook.make_env("push_block", block_goal_gap=0.1)

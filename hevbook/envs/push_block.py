@@ -69,6 +69,14 @@ def _block_counts(x):
     return None
 
 
+def _gap(x):
+    if x is None:
+        return None
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not GOAL_CLEARANCE <= x <= 20:
+        return f"None or a number in [{GOAL_CLEARANCE}, 20]"
+    return None
+
+
 OPTIONS = {
     "n_agents": Option(3, int_in(1, 6), "number of agents"),
     "block_counts": Option((2, 2, 2), _block_counts, "blocks of size 1, 2 and 3"),
@@ -77,6 +85,9 @@ OPTIONS = {
     "max_steps": Option(1000, int_in(1, 100_000), "decisions before truncation"),
     "rotate_arena": Option(True, is_bool, "put the goal on a random wall at each reset"),
     "grid_cells": Option(RL_CELLS, int_in(8, 128), "cells a side of the agents' grids"),
+    "block_goal_gap": Option(None, _gap, "blocks spawn with the circle around each at most this "
+                             "far from the goal (None: anywhere in the spawn square); for "
+                             "curricula"),
     # two cameras per agent, yawed left and right (REFERENCE.md section 7)
     **camera_options((33.0, -33.0)),
 }
@@ -91,6 +102,15 @@ PRESETS = {
     # size-1 blocks, 200 decisions. Random agents almost never deliver a block here.
     "book": {"arena_size": 13.0, "goal_depth": 3.0, "n_agents": 2, "block_counts": (2, 0, 0),
              "max_steps": 200},
+    # The book task with the blocks starting at most 1 (or 2.5) from the goal: the stages of
+    # the book's curriculum, where a push towards the goal pays off often enough to be learned.
+    **{f"book_gap{g:g}": {"arena_size": 13.0, "goal_depth": 3.0, "n_agents": 2,
+                          "block_counts": (2, 0, 0), "max_steps": 200, "block_goal_gap": g}
+       for g in (1.0, 2.5)},
+    # The smallest task that is still a team task, for a training test that must finish in a
+    # minute: a 12 x 12 arena, 2 agents, one size-1 block at most 1 from the goal, 50 decisions.
+    "tiny": {"arena_size": 12.0, "goal_depth": 3.0, "n_agents": 2, "block_counts": (1, 0, 0),
+             "max_steps": 50, "block_goal_gap": 1.0},
 }
 
 
@@ -155,7 +175,10 @@ class PushBlockEnv(ArenaEnv):
         # a block never starts touching the goal: its corners stay GOAL_CLEARANCE short of it
         limits = [half - depth - k / 2 * math.sqrt(2) - GOAL_CLEARANCE for k in sizes]
         limits += [math.inf] * self.n_agents
-        centers = self._spawn_points(rng, radii, half / 2, self.goal_normal, limits)
+        gap = o["block_goal_gap"]
+        bands = [(lim - (gap - GOAL_CLEARANCE), lim) if gap is not None else None
+                 for lim in limits[:len(sizes)]] + [None] * self.n_agents
+        centers = self._spawn_points(rng, radii, half / 2, self.goal_normal, limits, bands)
         self.blocks = {}  # shape -> (body, size)
         self._block_arrays = None
         for (x, y), size in zip(centers, sizes):
@@ -172,17 +195,20 @@ class PushBlockEnv(ArenaEnv):
             self._bodies[i], self._controls[i] = body, control
 
     @staticmethod
-    def _spawn_points(rng, radii, half_square, normal, limits, tries=500, layouts=200):
+    def _spawn_points(rng, radii, half_square, normal, limits, bands, tries=500, layouts=200):
         """Centres in ``[-half_square, half_square]^2``, each clear of the others (Chebyshev
         distance at least the sum of their clearance radii) and each at most ``limits[i]``
-        along ``normal`` (towards the goal). An object that finds no place within ``tries``
+        along ``normal`` (towards the goal); an object with a band ``(lo, hi)`` has its
+        coordinate along ``normal`` drawn uniformly from the band instead. An object that finds no place within ``tries``
         draws starts the whole layout again, up to ``layouts`` times: early objects can take
         the room the later ones need."""
         for _ in range(layouts):
             placed = []
-            for r, limit in zip(radii, limits):
+            for r, limit, band in zip(radii, limits, bands):
                 for _ in range(tries):
                     p = rng.uniform(-half_square, half_square, size=2)
+                    if band is not None:  # keep the position across the normal, set it along
+                        p = p + (rng.uniform(*band) - p @ normal) * normal
                     if p @ normal <= limit and all(
                             max(abs(p[0] - q[0]), abs(p[1] - q[1])) >= r + rq for q, rq in placed):
                         placed.append((p, r))

@@ -140,10 +140,10 @@ def load_team(run_dir: str, deterministic: bool = False):
     with open(os.path.join(run_dir, "config.json")) as f:
         raw = json.load(f)
     if "embed" in raw:  # MA-POCA
-        from .poca import POCAPolicy, load_run
+        from .poca import POCAPolicy, load_actor
 
-        config, _ = load_run(run_dir)
-        policy = POCAPolicy.load(run_dir, deterministic=deterministic)
+        config, actor = load_actor(run_dir)
+        policy = POCAPolicy(actor, deterministic=deterministic)
 
         def make(seed, policy=policy):
             policy.generator.manual_seed(int(seed))

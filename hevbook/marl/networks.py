@@ -65,9 +65,9 @@ class GridEncoder(nn.Module):
                 raise ValueError(f"a {rows} x {cols} grid is too small for a {kernel} x {kernel} "
                                  f"convolution of stride {stride}; allowed: grids of at least "
                                  f"{kernel} cells a side at that layer, or other conv sizes")
-            layers += [nn.Conv2d(channels, filters, kernel, stride), nn.ReLU()]
+            layers += [init_layer(nn.Conv2d(channels, filters, kernel, stride)), nn.ReLU()]
             channels, rows, cols = filters, rows_out, cols_out
-        layers += [nn.Flatten(), nn.Linear(channels * rows * cols, hidden), nn.ReLU()]
+        layers += [nn.Flatten(), init_layer(nn.Linear(channels * rows * cols, hidden)), nn.ReLU()]
         self.net = nn.Sequential(*layers)
         self.out_features = hidden
 
@@ -84,6 +84,26 @@ class GridEncoder(nn.Module):
         return self.net(obs.contiguous(memory_format=torch.channels_last))
 
 
+def init_layer(layer: nn.Module, gain: float = 2 ** 0.5) -> nn.Module:
+    """Orthogonal weights with ``gain``, zero bias (the usual PPO initialisation).
+
+    PyTorch's default initialisation shrinks activations layer by layer; through the five
+    layers of encoder and MLP the features end up so small that the policy's logits hardly
+    move with each update. Orthogonal weights with gain sqrt 2 keep ReLU activations at the
+    scale of the input.
+
+    Args:
+        layer: a ``Linear`` or ``Conv2d``.
+        gain: the orthogonal gain (sqrt 2 for ReLU layers; small for a policy head).
+
+    Returns:
+        The same layer.
+    """
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
 def mlp(in_features: int, hidden: int, layers: int) -> nn.Sequential:
     """``layers`` dense layers of width ``hidden``, ReLU after each.
 
@@ -97,7 +117,7 @@ def mlp(in_features: int, hidden: int, layers: int) -> nn.Sequential:
     """
     mods: list[nn.Module] = []
     for _ in range(layers):
-        mods += [nn.Linear(in_features, hidden), nn.ReLU()]
+        mods += [init_layer(nn.Linear(in_features, hidden)), nn.ReLU()]
         in_features = hidden
     return nn.Sequential(*mods)
 

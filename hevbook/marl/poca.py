@@ -51,7 +51,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .networks import DEFAULT_CONV, GridEncoder, action_branches, mlp
+from .networks import DEFAULT_CONV, GridEncoder, action_branches, init_layer, mlp
 
 
 # ------------------------------------------------------------------------------------------------
@@ -217,7 +217,8 @@ class Actor(nn.Module):
         self.branches = tuple(int(b) for b in branches)
         self.encoder = GridEncoder(obs_shape, hidden, conv)
         self.body = mlp(hidden, hidden, layers)
-        self.heads = nn.ModuleList(nn.Linear(hidden, n) for n in self.branches)
+        # a small gain: the first policy is close to uniform in every branch
+        self.heads = nn.ModuleList(init_layer(nn.Linear(hidden, n), 0.01) for n in self.branches)
 
     def forward(self, obs: torch.Tensor) -> list[torch.Tensor]:
         """Logits of every branch.
@@ -322,10 +323,12 @@ class POCACritic(nn.Module):
         super().__init__()
         self.branches = tuple(int(b) for b in branches)
         self.encoder = GridEncoder(obs_shape, hidden, conv)
-        self.obs_entity = nn.Linear(hidden, embed)  # g(o)
-        self.obs_action_entity = nn.Linear(hidden + sum(self.branches), embed)  # f(o, a)
+        self.obs_entity = init_layer(nn.Linear(hidden, embed), 1.0)  # g(o)
+        self.obs_action_entity = init_layer(nn.Linear(hidden + sum(self.branches), embed),
+                                            1.0)  # f(o, a)
         self.attention = ResidualSelfAttention(embed, heads)
-        self.head = nn.Sequential(mlp(embed, hidden, layers), nn.Linear(hidden, 1))
+        self.head = nn.Sequential(mlp(embed, hidden, layers), init_layer(nn.Linear(hidden, 1),
+                                                                          1.0))
 
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         """Encode ``(batch, agents, C, H, W)`` observations to ``(batch, agents, hidden)``."""
@@ -457,7 +460,7 @@ class POCAPolicy:
         """The actor of a run directory written by :func:`train_poca`.
 
         Args:
-            run_dir: the run directory (``config.json`` and ``checkpoint.pt``).
+            run_dir: the run directory (``config.json``, and ``policy.pt`` or ``checkpoint.pt``).
             deterministic: see the class.
             seed: see the class.
 
@@ -465,13 +468,9 @@ class POCAPolicy:
             The policy.
 
         Raises:
-            FileNotFoundError: the run has no checkpoint yet.
+            FileNotFoundError: the run has neither ``policy.pt`` nor ``checkpoint.pt``.
         """
-        config, state = load_run(run_dir)
-        env = make_stage_env(config, config.stages()[-1])
-        actor = build_actor(config, env)
-        actor.load_state_dict(state["actor"])
-        return cls(actor, deterministic, seed)
+        return cls(load_actor(run_dir)[1], deterministic, seed)
 
     def __call__(self, env, observations) -> dict:
         """Actions of the live agents of ``env``."""
@@ -729,7 +728,10 @@ def poca_update(actor: Actor, critic: POCACritic, optimizer: torch.optim.Optimiz
     T, n, a = rollout.alive.shape
     keep = rollout.alive.reshape(T * n, a).any(1)
     flat = lambda x: torch.from_numpy(x.reshape(T * n, *x.shape[2:])[keep])  # noqa: E731
-    obs, alive, actions = flat(rollout.obs), flat(rollout.alive), flat(rollout.actions)
+    # observations channels-last once per update: every minibatch's (b, a, C, H, W) is then a
+    # permuted view that the convolutions read without a copy
+    obs = flat(np.ascontiguousarray(rollout.obs.transpose(0, 1, 2, 4, 5, 3)))
+    alive, actions = flat(rollout.alive), flat(rollout.actions)
     old_logp, old_values = flat(rollout.logp), flat(rollout.values)
     old_baselines, returns = flat(rollout.baselines), flat(rollout.returns)
     advantages = returns - old_baselines
@@ -743,7 +745,7 @@ def poca_update(actor: Actor, critic: POCACritic, optimizer: torch.optim.Optimiz
         for start in range(0, steps, per_batch):
             idx = order[start:start + per_batch]
             m = alive[idx]
-            o = obs[idx]
+            o = obs[idx].permute(0, 1, 4, 2, 3)  # (b, a, C, H, W), channels-last strides
             # the actor reads every slot (absent ones are zeros) and the absent are dropped after:
             # cheaper than copying out the live observations
             logits = actor(o.reshape(-1, *o.shape[2:]))
@@ -793,6 +795,8 @@ def _clipped_mse(pred, old, target, epsilon, mask):
 # Training loop: checkpoints, logs, curriculum
 # ------------------------------------------------------------------------------------------------
 CHECKPOINT = "checkpoint.pt"
+#: the actor alone, written beside every checkpoint: all a trained team needs to play.
+POLICY = "policy.pt"
 CONFIG = "config.json"
 LOG = "log.csv"
 #: the commands that made a run, with their commits (written by ``hevbook train``).
@@ -844,6 +848,38 @@ def load_run(run_dir: str) -> tuple[POCAConfig, dict]:
     return config, state
 
 
+def load_actor(run_dir: str) -> tuple[POCAConfig, Actor]:
+    """The config and trained actor of a run: from ``policy.pt`` (the actor alone, what a
+    shipped team needs) or else from ``checkpoint.pt``.
+
+    Args:
+        run_dir: a directory written by :func:`train_poca`, or a copy of its ``config.json``
+            and ``policy.pt``.
+
+    Returns:
+        ``(config, actor)``, the actor in eval mode.
+
+    Raises:
+        FileNotFoundError: no config, or neither file.
+    """
+    config_path = os.path.join(run_dir, CONFIG)
+    if not os.path.exists(config_path):
+        raise FileNotFoundError(f"{config_path} does not exist: {run_dir!r} is not an MA-POCA "
+                                f"run directory")
+    with open(config_path) as f:
+        config = POCAConfig.from_json(f.read())
+    for name in (POLICY, CHECKPOINT):
+        path = os.path.join(run_dir, name)
+        if os.path.exists(path):
+            state = torch.load(path, weights_only=True)["actor"]
+            break
+    else:
+        raise FileNotFoundError(f"{run_dir!r} has neither {POLICY} nor {CHECKPOINT}")
+    actor = build_actor(config, make_stage_env(config, config.stages()[-1]))
+    actor.load_state_dict(state)
+    return config, actor.eval()
+
+
 def _schedule(start: float, end: float, progress: float) -> float:
     return start + (end - start) * min(max(progress, 0.0), 1.0)
 
@@ -879,9 +915,9 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
 
     ``out`` holds ``config.json``, ``checkpoint.pt`` (actor, critic and optimiser
     ``state_dict``s, counters and random states, written atomically every ``checkpoint_every``
-    updates, at the end and when interrupted) and ``log.csv`` (one row per update; TensorBoard
-    scalars too when ``tensorboard`` is installed). With ``resume`` the run continues from the
-    checkpoint: the networks, optimiser, counters, curriculum stage and random streams are
+    updates, at the end and when interrupted), ``policy.pt`` (the actor alone) and ``log.csv``
+    (one row per update; TensorBoard scalars too when ``tensorboard`` is installed). With
+    ``resume`` the run continues from the checkpoint: the networks, optimiser, counters, curriculum stage and random streams are
     restored; the env copies start new episodes (the episodes in flight are not saved).
 
     Args:
@@ -967,6 +1003,7 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
             "optimizer": optimizer.state_dict(), "generator": generator.get_state(),
             "torch_rng": torch.get_rng_state(), "counters": dict(counters),
             "recent": json.dumps(recent)})
+        save_checkpoint(os.path.join(out, POLICY), {"actor": actor.state_dict()})
         _write_log(log_path, rows)
 
     writer = None
@@ -1004,7 +1041,8 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
             recent = (recent + finished)[-config.promote_window:]
             elapsed = time.perf_counter() - start
             counters["wall_s"] += elapsed
-            mean = lambda k: float(np.mean([e[k] for e in recent])) if recent else float("nan")  # noqa: E731
+            mean = lambda k: (float(np.mean([e[k] for e in recent]))  # noqa: E731
+                              if recent else float("nan"))
             row = {**{k: counters[k] for k in ("update", "agent_steps", "env_steps",
                                                "episodes", "stage")},
                    "preset": stages[counters["stage"]], "return": mean("return"),

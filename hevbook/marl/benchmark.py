@@ -1,0 +1,114 @@
+"""``hevbook bench train``: learner throughput of MA-POCA beside the SB3 PPO baseline.
+
+Both trainers learn on the same env (Push Block's ``book`` preset, world frame by default) with
+the same grid encoder (:class:`~hevbook.marl.networks.GridEncoder`, 256 wide), the same rollout
+(32 env copies x 64 decisions), minibatch (1,024 agent steps), epochs (3) and torch threads.
+A figure is agent steps per second of the whole learner: collecting the rollout and the updates,
+from the first rollout on (building the networks and the first resets excluded). MA-POCA is
+measured before and after SB3 and its slower figure kept, so a machine whose load changes during
+the run does not flatter it. The target is the ratio: at least 2 (aim for 5).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+
+import torch
+
+#: the least ratio of MA-POCA's rate to SB3's, and the aim.
+TRAIN_TARGET, TRAIN_AIM = 2.0, 5.0
+
+
+def measure_poca_throughput(config, agent_steps: int) -> dict:
+    """Agent steps per second of MA-POCA learning for ``agent_steps`` (whole rollouts).
+
+    Args:
+        config: a :class:`~hevbook.marl.poca.POCAConfig`.
+        agent_steps: how many agent steps to train (rounded up to whole rollouts).
+
+    Returns:
+        ``{"trainer", "threads", "agent_steps", "seconds", "agent_steps_per_s"}``.
+    """
+    from .poca import train_poca
+
+    threads_before = torch.get_num_threads()
+    walls = []
+    try:
+        with tempfile.TemporaryDirectory() as out:
+            row = train_poca(config, agent_steps, os.path.join(out, "run"), progress=False,
+                             checkpoint_every=10**9,
+                             on_update=lambda r: walls.append(r["wall_s"]))
+    finally:
+        torch.set_num_threads(threads_before)
+    return {"trainer": "poca", "threads": config.threads, "agent_steps": int(row["agent_steps"]),
+            "seconds": walls[-1], "agent_steps_per_s": row["agent_steps"] / walls[-1]}
+
+
+def bench_train(agent_steps: int | None = None, threads: int = 2, env: str = "push_block",
+                frame: str = "world", preset: str = "book", progress: bool = True) -> dict:
+    """MA-POCA and SB3 PPO throughput on the same env and sizes, measured in one run.
+
+    Args:
+        agent_steps: agent steps per measurement (default: three rollouts, 12,288 on the book
+            preset).
+        threads: torch threads of both trainers (2: both cores of the reference machine).
+        env: the env.
+        frame: the frame.
+        preset: the env preset.
+        progress: print a line per measurement.
+
+    Returns:
+        ``{"benchmark", "machine", "settings", "rows", "ratio", "target", "aim",
+        "load_average_before"}``.
+
+    Raises:
+        ValueError: fewer than one agent step or thread.
+    """
+    import hevbook
+
+    from ..bench import machine_info
+    from .poca import POCAConfig
+    from .ppo_sb3 import SB3PPOConfig
+
+    if threads < 1:
+        raise ValueError(f"threads must be positive, got {threads!r}")
+    n_envs, horizon, minibatch, epochs, hidden = 32, 64, 1024, 3, 256
+    n_agents = hevbook.make_env(env, preset=preset).n_agents
+    if agent_steps is None:
+        agent_steps = 3 * n_envs * horizon * n_agents
+    if agent_steps < 1:
+        raise ValueError(f"agent_steps must be positive, got {agent_steps!r}")
+    load = os.getloadavg()
+    poca = POCAConfig(env=env, frame=frame, preset=preset, n_envs=n_envs, horizon=horizon,
+                      minibatch=minibatch, epochs=epochs, hidden=hidden, threads=threads)
+    sb3 = SB3PPOConfig(env=env, frame=frame, preset=preset, n_envs=n_envs, n_steps=horizon,
+                       batch_size=minibatch, n_epochs=epochs, hidden=hidden, threads=threads)
+    rows = []
+    for label, measure in (("poca", lambda: measure_poca_throughput(poca, agent_steps)),
+                           ("sb3_ppo", lambda: _sb3(sb3, agent_steps)),
+                           ("poca", lambda: measure_poca_throughput(poca, agent_steps))):
+        start = time.perf_counter()
+        row = measure()
+        row["wall_s"] = time.perf_counter() - start
+        rows.append(row)
+        if progress:
+            print(f"{label:<8} {row['agent_steps_per_s']:8.0f} agent steps/s "
+                  f"({row['agent_steps']} agent steps in {row['seconds']:.1f} s, "
+                  f"{threads} threads)", flush=True)
+    poca_rate = min(r["agent_steps_per_s"] for r in rows if r["trainer"] == "poca")
+    sb3_rate = next(r["agent_steps_per_s"] for r in rows if r["trainer"] == "sb3_ppo")
+    return {"benchmark": "train", "machine": machine_info(), "load_average_before": load,
+            "settings": {"env": env, "frame": frame, "preset": preset, "n_envs": n_envs,
+                         "horizon": horizon, "minibatch": minibatch, "epochs": epochs,
+                         "hidden": hidden, "threads": threads, "agent_steps": agent_steps},
+            "rows": rows, "poca_agent_steps_per_s": poca_rate,
+            "sb3_agent_steps_per_s": sb3_rate, "ratio": poca_rate / sb3_rate,
+            "target": TRAIN_TARGET, "aim": TRAIN_AIM}
+
+
+def _sb3(config, agent_steps):
+    from .ppo_sb3 import measure_sb3_throughput
+
+    return measure_sb3_throughput(config, agent_steps)
