@@ -255,7 +255,14 @@ class MultiCategorical:
         self.dists = [torch.distributions.Categorical(logits=lg) for lg in logits]
 
     def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Sample ``(batch, branches)`` actions (from ``generator`` when given)."""
+        """Sample actions.
+
+        Args:
+            generator: the random stream (``None``: torch's global one).
+
+        Returns:
+            ``(batch, branches)`` integer actions.
+        """
         return torch.stack([torch.multinomial(d.probs, 1, generator=generator).squeeze(-1)
                             for d in self.dists], dim=-1)
 
@@ -264,7 +271,14 @@ class MultiCategorical:
         return torch.stack([d.probs.argmax(-1) for d in self.dists], dim=-1)
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
-        """Summed log-probability of ``(batch, branches)`` actions, ``(batch,)``."""
+        """Summed log-probability of actions.
+
+        Args:
+            actions: ``(batch, branches)`` integers.
+
+        Returns:
+            ``(batch,)``.
+        """
         return sum(d.log_prob(actions[..., k]) for k, d in enumerate(self.dists))
 
     def entropy(self) -> torch.Tensor:
@@ -331,12 +345,26 @@ class POCACritic(nn.Module):
                                                                           1.0))
 
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
-        """Encode ``(batch, agents, C, H, W)`` observations to ``(batch, agents, hidden)``."""
+        """Encode every agent's observation.
+
+        Args:
+            obs: ``(batch, agents, C, H, W)``.
+
+        Returns:
+            ``(batch, agents, hidden)``.
+        """
         b, a = obs.shape[:2]
         return self.encoder(obs.reshape(b * a, *obs.shape[2:])).reshape(b, a, -1)
 
     def one_hot(self, actions: torch.Tensor) -> torch.Tensor:
-        """``(..., branches)`` integer actions as concatenated one-hot vectors."""
+        """Actions as concatenated one-hot vectors.
+
+        Args:
+            actions: ``(..., branches)`` integers.
+
+        Returns:
+            ``(..., sum of branch sizes)`` floats.
+        """
         return torch.cat([F.one_hot(actions[..., k].long(), n).float()
                           for k, n in enumerate(self.branches)], dim=-1)
 
@@ -435,7 +463,15 @@ def stack_observations(env, observations: dict) -> tuple[np.ndarray, list[int]]:
 
 
 def to_env_actions(env, actions: np.ndarray) -> dict:
-    """Rows of ``(agents, branches)`` integer actions as the env's action dict (live agents)."""
+    """Rows of integer actions as the env's action dict.
+
+    Args:
+        env: an hevbook env.
+        actions: ``(live agents, branches)`` integers, rows in the order of ``env.agents``.
+
+    Returns:
+        ``{agent: action}``: arrays for the world frame, ints for the ego frames.
+    """
     if env.frame == "world":
         return {a: actions[i].astype(np.int64) for i, a in enumerate(env.agents)}
     return {a: int(actions[i, 0]) for i, a in enumerate(env.agents)}
@@ -485,21 +521,45 @@ class POCAPolicy:
 # Rollout over several env copies
 # ------------------------------------------------------------------------------------------------
 def make_stage_env(config: POCAConfig, preset):
-    """One env of a curriculum stage (or of the run's preset)."""
+    """One env of a curriculum stage (or of the run's preset).
+
+    Args:
+        config: the run's config (env, frame, env options).
+        preset: the stage's preset.
+
+    Returns:
+        The env.
+    """
     import hevbook
 
     return hevbook.make_env(config.env, frame=config.frame, preset=preset, **config.env_options)
 
 
 def build_actor(config: POCAConfig, env) -> Actor:
-    """The actor for ``env``'s spaces with ``config``'s sizes."""
+    """The actor for an env's spaces with a config's sizes.
+
+    Args:
+        config: the run's config.
+        env: an env of the run.
+
+    Returns:
+        A new :class:`Actor`.
+    """
     agent = env.possible_agents[0]
     return Actor(env.observation_space(agent).shape, action_branches(env.action_space(agent)),
                  config.hidden, config.layers, config.conv)
 
 
 def build_critic(config: POCAConfig, env) -> POCACritic:
-    """The critic for ``env``'s spaces with ``config``'s sizes."""
+    """The critic for an env's spaces with a config's sizes.
+
+    Args:
+        config: the run's config.
+        env: an env of the run.
+
+    Returns:
+        A new :class:`POCACritic`.
+    """
     agent = env.possible_agents[0]
     return POCACritic(env.observation_space(agent).shape,
                       action_branches(env.action_space(agent)), config.hidden, config.layers,
@@ -555,8 +615,10 @@ class VectorTeams:
         self.returns[k], self.lengths[k], self.events[k] = 0.0, 0, []
 
     def step(self, actions: np.ndarray):
-        """Step every copy with ``(n, agents, branches)`` actions (rows of absent agents are
-        ignored).
+        """Step every copy.
+
+        Args:
+            actions: ``(n, agents, branches)`` integers; rows of absent agents are ignored.
 
         Returns:
             ``(rewards (n, agents), terminated (n,), truncated (n,), final_obs, final_alive)``:
@@ -613,7 +675,19 @@ CRITIC_CHUNK = 512
 
 @dataclass
 class Rollout:
-    """One rollout: ``T`` steps of ``n`` copies of ``agents`` agents (arrays by name)."""
+    """One rollout: ``T`` steps of ``n`` env copies of ``A`` agent slots.
+
+    Args:
+        obs: ``(T, n, A, C, H, W)`` observations (zeros for absent agents).
+        alive: ``(T, n, A)`` bool, the agents that acted.
+        actions: ``(T, n, A, branches)``.
+        logp: ``(T, n, A)`` log-probabilities of the actions under the behaviour policy.
+        values: ``(T, n)`` group values.
+        baselines: ``(T, n, A)`` counterfactual baselines.
+        rewards: ``(T, n, A)``.
+        next_values: ``(T, n)`` the bootstrap value after each step.
+        returns: ``(T, n, A)`` lambda-returns.
+    """
 
     obs: np.ndarray  # (T, n, A, C, H, W)
     alive: np.ndarray  # (T, n, A) bool
@@ -917,8 +991,9 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
     ``state_dict``s, counters and random states, written atomically every ``checkpoint_every``
     updates, at the end and when interrupted), ``policy.pt`` (the actor alone) and ``log.csv``
     (one row per update; TensorBoard scalars too when ``tensorboard`` is installed). With
-    ``resume`` the run continues from the checkpoint: the networks, optimiser, counters, curriculum stage and random streams are
-    restored; the env copies start new episodes (the episodes in flight are not saved).
+    ``resume`` the run continues from the checkpoint: the networks, optimiser, counters,
+    curriculum stage and random streams are restored; the env copies start new episodes (the
+    episodes in flight are not saved).
 
     Args:
         config: the run's hyperparameters.

@@ -712,7 +712,7 @@ def train_sb3_ppo(config: SB3PPOConfig, total_steps: int, out_dir, resume: bool 
             config that differs from the saved one on resume, or a batch larger than a rollout.
         FileExistsError: ``out_dir`` already holds a run and ``resume`` is false.
     """
-    from tqdm.auto import tqdm
+    from tqdm import tqdm
 
     config.validate()
     for name, value, lo in (("total_steps", total_steps, 1),
