@@ -215,3 +215,14 @@ def test_grid_encoder_refuses_a_grid_too_small():
     with pytest.raises(ValueError, match="too small"):
         GridEncoder((5, 6, 6))
     assert GridEncoder((5, 32, 32), hidden=64)(torch.zeros(2, 5, 32, 32)).shape == (2, 64)
+
+
+def test_the_collector_process_trains_and_resumes(tmp_path):
+    out = str(tmp_path / "async")
+    config = POCAConfig(env="dungeon_escape", collector_process=True, **TINY)
+    rows = []
+    row = train_poca(config, 100, out, progress=False, on_update=rows.append)
+    assert row["update"] >= 2 and all(np.isfinite(r["value_loss"]) for r in rows)
+    assert rows[-1]["agent_steps"] > rows[0]["agent_steps"]
+    row2 = train_poca(config, 200, out, resume=True, progress=False)
+    assert row2["update"] > row["update"] and row2["agent_steps"] >= 200

@@ -94,6 +94,10 @@ class POCAConfig:
         max_grad_norm: gradient clipping norm.
         normalize_advantages: standardise advantages per minibatch.
         threads: torch threads.
+        collector_process: play the rollouts in a second process (one more core) while the
+            learner updates on the previous rollout (:class:`AsyncCollector`); the data is then
+            one update old. The process is started with ``spawn``, so a script that trains
+            this way needs the usual ``if __name__ == "__main__":`` guard.
     """
 
     env: str = "push_block"
@@ -126,6 +130,7 @@ class POCAConfig:
     max_grad_norm: float = 0.5
     normalize_advantages: bool = True
     threads: int = 1
+    collector_process: bool = False
 
     def __post_init__(self):
         import hevbook
@@ -700,9 +705,139 @@ class Rollout:
     returns: np.ndarray  # (T, n, A)
 
 
+@dataclass
+class Experience:
+    """What the env copies gave in one rollout, before the critic has seen it.
+
+    Args:
+        obs: ``(T, n, A, C, H, W)`` observations (zeros for absent agents).
+        alive: ``(T, n, A)`` bool, the agents that acted.
+        actions: ``(T, n, A, branches)``.
+        logp: ``(T, n, A)`` log-probabilities under the policy that acted.
+        rewards: ``(T, n, A)``.
+        ended: ``(T, n)`` bool, the copy's episode ended at this step.
+        truncated: ``[(t, k, final_obs, final_alive)]`` for every copy truncated at the limit.
+        last_obs: ``(n, A, C, H, W)``, the observations after the last step.
+        last_alive: ``(n, A)``.
+        finished: the figures of every episode that ended (see :class:`VectorTeams`).
+    """
+
+    obs: np.ndarray
+    alive: np.ndarray
+    actions: np.ndarray
+    logp: np.ndarray
+    rewards: np.ndarray
+    ended: np.ndarray
+    truncated: list
+    last_obs: np.ndarray
+    last_alive: np.ndarray
+    finished: list
+
+
+def play(actor: Actor, teams: VectorTeams, horizon: int, generator: torch.Generator,
+         obs: np.ndarray | None = None) -> Experience:
+    """Play ``horizon`` steps of every copy, one batched forward pass of the actor per step.
+
+    Args:
+        actor: the policy.
+        teams: the env copies (their episodes carry over between rollouts).
+        horizon: steps per copy.
+        generator: the sampling stream.
+        obs: a ``(horizon, n, A, C, H, W)`` float32 array to write the observations into (a
+            shared buffer); a new one when ``None``.
+
+    Returns:
+        An :class:`Experience`.
+    """
+    n, a = teams.n, teams.n_agents
+    branches = len(actor.branches)
+    if obs is None:
+        obs = np.zeros((horizon, n, a, *teams.obs_shape), np.float32)
+    alive = np.zeros((horizon, n, a), bool)
+    actions = np.zeros((horizon, n, a, branches), np.int64)
+    logp = np.zeros((horizon, n, a), np.float32)
+    rewards = np.zeros((horizon, n, a), np.float32)
+    ended = np.zeros((horizon, n), bool)
+    truncated: list[tuple[int, int, np.ndarray, np.ndarray]] = []
+    with torch.no_grad():
+        for t in range(horizon):
+            obs[t], alive[t] = teams.obs, teams.alive
+            o = torch.from_numpy(obs[t])
+            m = torch.from_numpy(alive[t])
+            dist = actor.distribution(o[m])
+            act = dist.sample(generator)
+            full = torch.zeros((n, a, branches), dtype=torch.int64)
+            full[m] = act
+            actions[t] = full.numpy()
+            logp[t][alive[t]] = dist.log_prob(act).numpy()
+            r, term, trunc, final_obs, final_alive = teams.step(actions[t])
+            rewards[t] = r
+            ended[t] = term | trunc
+            for k in np.flatnonzero(trunc):
+                truncated.append((t, int(k), final_obs[k], final_alive[k]))
+    finished, teams.finished = teams.finished, []
+    return Experience(obs, alive, actions, logp, rewards, ended, truncated, teams.obs.copy(),
+                      teams.alive.copy(), finished)
+
+
+def score(critic: POCACritic, exp: Experience, gamma: float, lam: float) -> Rollout:
+    """The critic's values and baselines over a rollout, the bootstraps and the returns.
+
+    The critic runs once over the whole rollout (large batches are cheaper than one small batch
+    per step). The bootstrap after each step is the value of the next state of the same
+    episode, of the final observation of a truncated episode, of the current state after the
+    last step, and 0 after termination.
+
+    Args:
+        critic: the critic.
+        exp: from :func:`play`.
+        gamma: discount.
+        lam: lambda.
+
+    Returns:
+        A :class:`Rollout`.
+    """
+    horizon, n, a = exp.alive.shape
+    obs_shape = exp.obs.shape[3:]
+    branches = exp.actions.shape[-1]
+    values = np.zeros((horizon, n), np.float32)
+    baselines = np.zeros((horizon, n, a), np.float32)
+    next_values = np.zeros((horizon, n), np.float32)
+    step = max(1, CRITIC_CHUNK // n)
+    with torch.no_grad():
+        for t0 in range(0, horizon, step):
+            sl = slice(t0, t0 + step)
+            o = torch.from_numpy(exp.obs[sl].reshape(-1, a, *obs_shape))
+            m = torch.from_numpy(exp.alive[sl].reshape(-1, a))
+            act = torch.from_numpy(exp.actions[sl].reshape(-1, a, branches))
+            features = critic.encode(o)
+            values[sl] = critic.value(features, m).numpy().reshape(-1, n)
+            baselines[sl] = critic.baselines(features, act, m).numpy().reshape(-1, n, a)
+        next_values[:-1] = values[1:]
+        o, m = torch.from_numpy(exp.last_obs), torch.from_numpy(exp.last_alive)
+        next_values[-1] = critic.value(critic.encode(o), m).numpy()
+        next_values[exp.ended] = 0.0
+        if exp.truncated:
+            fo = torch.from_numpy(np.stack([x[2] for x in exp.truncated]))
+            fm = torch.from_numpy(np.stack([x[3] for x in exp.truncated]))
+            has_agent = fm.any(1)
+            v = torch.zeros(len(exp.truncated))
+            if has_agent.any():
+                v[has_agent] = critic.value(critic.encode(fo[has_agent]), fm[has_agent])
+            for (t, k, _, _), value in zip(exp.truncated, v.numpy()):
+                next_values[t, k] = value
+    continues = np.zeros((horizon, n, a), np.float32)
+    continues[:-1] = exp.alive[1:] & exp.alive[:-1] & ~exp.ended[:-1, :, None]
+    returns = lambda_returns(exp.rewards, next_values, continues, gamma, lam)
+    return Rollout(exp.obs, exp.alive, exp.actions, exp.logp, values, baselines, exp.rewards,
+                   next_values, returns)
+
+
 def collect_rollout(actor: Actor, critic: POCACritic, teams: VectorTeams, horizon: int,
                     gamma: float, lam: float, generator: torch.Generator) -> Rollout:
-    """Play ``horizon`` steps of every copy with batched inference and compute the returns.
+    """Play ``horizon`` steps of every copy and score them: :func:`play`, then :func:`score`.
+
+    The episodes that ended are left in ``teams.finished``.
 
     Args:
         actor: the policy.
@@ -716,65 +851,110 @@ def collect_rollout(actor: Actor, critic: POCACritic, teams: VectorTeams, horizo
     Returns:
         A :class:`Rollout`.
     """
-    n, a = teams.n, teams.n_agents
-    branches = len(actor.branches)
-    obs = np.zeros((horizon, n, a, *teams.obs_shape), np.float32)
-    alive = np.zeros((horizon, n, a), bool)
-    actions = np.zeros((horizon, n, a, branches), np.int64)
-    logp = np.zeros((horizon, n, a), np.float32)
-    values = np.zeros((horizon, n), np.float32)
-    baselines = np.zeros((horizon, n, a), np.float32)
-    rewards = np.zeros((horizon, n, a), np.float32)
-    next_values = np.zeros((horizon, n), np.float32)
-    ended = np.zeros((horizon, n), bool)
-    truncated_at: list[tuple[int, int, np.ndarray, np.ndarray]] = []
-    with torch.no_grad():
-        for t in range(horizon):
-            obs[t], alive[t] = teams.obs, teams.alive
-            o = torch.from_numpy(obs[t])
-            m = torch.from_numpy(alive[t])
-            dist = actor.distribution(o[m])
-            act = dist.sample(generator)
-            full = torch.zeros((n, a, branches), dtype=torch.int64)
-            full[m] = act
-            actions[t] = full.numpy()
-            lp = np.zeros((n, a), np.float32)
-            lp[alive[t]] = dist.log_prob(act).numpy()
-            logp[t] = lp
-            r, term, trunc, final_obs, final_alive = teams.step(actions[t])
-            rewards[t] = r
-            ended[t] = term | trunc
-            for k in np.flatnonzero(trunc):
-                truncated_at.append((t, k, final_obs[k], final_alive[k]))
-        # the critic runs once over the whole rollout (large batches are cheaper than one small
-        # batch per step), then the bootstrap values: the next state of the same episode, the
-        # final observation of a truncated episode, the current state after the last step, and
-        # 0 after termination
-        for t0 in range(0, horizon, max(1, CRITIC_CHUNK // n)):
-            sl = slice(t0, t0 + max(1, CRITIC_CHUNK // n))
-            o = torch.from_numpy(obs[sl].reshape(-1, a, *teams.obs_shape))
-            m = torch.from_numpy(alive[sl].reshape(-1, a))
-            act = torch.from_numpy(actions[sl].reshape(-1, a, branches))
-            features = critic.encode(o)
-            values[sl] = critic.value(features, m).numpy().reshape(-1, n)
-            baselines[sl] = critic.baselines(features, act, m).numpy().reshape(-1, n, a)
-        next_values[:-1] = values[1:]
-        o, m = torch.from_numpy(teams.obs), torch.from_numpy(teams.alive)
-        next_values[-1] = critic.value(critic.encode(o), m).numpy()
-        next_values[ended] = 0.0
-        if truncated_at:
-            fo = torch.from_numpy(np.stack([x[2] for x in truncated_at]))
-            fm = torch.from_numpy(np.stack([x[3] for x in truncated_at]))
-            has_agent = fm.any(1)
-            v = torch.zeros(len(truncated_at))
-            if has_agent.any():
-                v[has_agent] = critic.value(critic.encode(fo[has_agent]), fm[has_agent])
-            for (t, k, _, _), value in zip(truncated_at, v.numpy()):
-                next_values[t, k] = value
-    continues = np.zeros((horizon, n, a), np.float32)
-    continues[:-1] = alive[1:] & alive[:-1] & ~ended[:-1, :, None]
-    returns = lambda_returns(rewards, next_values, continues, gamma, lam)
-    return Rollout(obs, alive, actions, logp, values, baselines, rewards, next_values, returns)
+    exp = play(actor, teams, horizon, generator)
+    teams.finished = exp.finished
+    return score(critic, exp, gamma, lam)
+
+
+# ------------------------------------------------------------------------------------------------
+# Collecting in a second process, while the learner updates
+# ------------------------------------------------------------------------------------------------
+def _collector_main(config: POCAConfig, buffers: list, pipe, obs_shape, n_agents) -> None:
+    """The collector process: env copies and a copy of the actor, playing on request."""
+    torch.set_num_threads(1)
+    env = make_stage_env(config, config.stages()[0])
+    actor = build_actor(config, env)
+    generator = torch.Generator()
+    teams = None
+    while True:
+        message = pipe.recv()
+        if message[0] == "stop":
+            return
+        if message[0] == "teams":  # (preset, seed, start_episode, sampling seed)
+            _, preset, seed, start_episode, sampling_seed = message
+            teams = VectorTeams(lambda: make_stage_env(config, preset), config.n_envs, seed,
+                                start_episode)
+            generator.manual_seed(sampling_seed)
+            continue
+        _, index, state = message  # "play"
+        actor.load_state_dict(state)
+        exp = play(actor, teams, config.horizon, generator, obs=buffers[index].numpy())
+        exp.obs = None  # it is in the shared buffer
+        pipe.send(exp)
+
+
+class AsyncCollector:
+    """Plays rollouts in a second process while the learner updates on the previous one.
+
+    The collector acts with the weights it was sent when the rollout began, one update behind
+    the learner; PPO's ratio is taken against the log-probabilities of the policy that acted, so
+    the update stays correct, a little off-policy (as in asynchronous PPO). Observations travel
+    through two shared buffers, used in turn, so nothing large is copied between processes.
+
+    Args:
+        config: the run's config (env, sizes, horizon, n_envs).
+        obs_shape: ``(C, H, W)``.
+        n_agents: agent slots per env copy.
+    """
+
+    def __init__(self, config: POCAConfig, obs_shape, n_agents: int):
+        import torch.multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        shape = (config.horizon, config.n_envs, n_agents, *obs_shape)
+        self.buffers = [torch.zeros(shape).share_memory_() for _ in range(2)]
+        self.pipe, child = ctx.Pipe()
+        self.process = ctx.Process(target=_collector_main,
+                                   args=(config, self.buffers, child, obs_shape, n_agents),
+                                   daemon=True)
+        self.process.start()
+        self.next_index = 0
+        self.pending: list[int] = []
+
+    def reset_teams(self, preset, seed: int, start_episode: int, sampling_seed: int) -> None:
+        """Start new env copies of ``preset`` (at the start, and at a curriculum promotion).
+
+        Args:
+            preset: the stage's preset.
+            seed: the reset seed of the copies.
+            start_episode: the episode counter to start from.
+            sampling_seed: seeds the collector's sampling stream.
+        """
+        self.pipe.send(("teams", preset, seed, start_episode, sampling_seed))
+
+    def request(self, actor: Actor) -> None:
+        """Start a rollout with the actor's current weights.
+
+        Args:
+            actor: the learner's actor.
+        """
+        state = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+        self.pipe.send(("play", self.next_index, state))
+        self.pending.append(self.next_index)
+        self.next_index = 1 - self.next_index
+
+    def receive(self) -> Experience:
+        """Wait for the oldest requested rollout.
+
+        Returns:
+            Its :class:`Experience`, the observations a view of a shared buffer that stays
+            valid until the rollout after the next is requested.
+        """
+        exp = self.pipe.recv()
+        exp.obs = self.buffers[self.pending.pop(0)].numpy()
+        return exp
+
+    def close(self) -> None:
+        """Stop the collector process (a rollout in flight is dropped)."""
+        if self.process.is_alive():
+            if self.pending:
+                self.process.terminate()
+            else:
+                self.pipe.send(("stop",))
+            self.process.join(timeout=10)
+            if self.process.is_alive():
+                self.process.kill()
+        self.pipe.close()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1066,11 +1246,28 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
         recent = json.loads(state["recent"])
     rows = _read_log(log_path, counters["update"])
 
-    def make_teams():
+    collector = (AsyncCollector(config, shape0, len(env0.possible_agents))
+                 if config.collector_process else None)
+    teams = None
+
+    def start_stage():
+        """New env copies of the current stage; with a collector, its first rollout starts."""
+        nonlocal teams
         preset = stages[counters["stage"]]
-        return VectorTeams(lambda: make_stage_env(config, preset), config.n_envs,
-                           seed=config.seed * 1000 + counters["stage"],
-                           start_episode=counters["update"] * 1000)
+        seed, first = config.seed * 1000 + counters["stage"], counters["update"] * 1000
+        if collector is None:
+            teams = VectorTeams(lambda: make_stage_env(config, preset), config.n_envs, seed,
+                                start_episode=first)
+        else:
+            collector.reset_teams(preset, seed, first, config.seed * 7919 + counters["update"])
+            collector.request(actor)
+
+    def next_experience() -> Experience:
+        if collector is None:
+            return play(actor, teams, config.horizon, generator)
+        exp = collector.receive()
+        collector.request(actor)  # the next rollout plays while this one trains
+        return exp
 
     def checkpoint():
         save_checkpoint(ckpt_path, {
@@ -1088,11 +1285,11 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
     except ImportError:  # TensorBoard is optional
         pass
 
-    teams = make_teams()
     bar = tqdm(total=total_agent_steps, initial=min(counters["agent_steps"], total_agent_steps),
                disable=not progress, unit=" agent steps", dynamic_ncols=True)
     row = rows[-1] if rows else {}
     try:
+        start_stage()
         while counters["agent_steps"] < total_agent_steps:
             start = time.perf_counter()
             frac = counters["agent_steps"] / total_agent_steps
@@ -1102,8 +1299,8 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
             for group in optimizer.param_groups:
                 group["lr"] = lr
             actor.eval(), critic.eval()
-            rollout = collect_rollout(actor, critic, teams, config.horizon, config.gamma,
-                                      config.lam, generator)
+            exp = next_experience()
+            rollout = score(critic, exp, config.gamma, config.lam)
             actor.train(), critic.train()
             losses = poca_update(actor, critic, optimizer, rollout, config, epsilon, beta,
                                  generator)
@@ -1111,7 +1308,7 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
             counters["update"] += 1
             counters["agent_steps"] += steps
             counters["env_steps"] += int(rollout.alive.any(2).sum())
-            finished, teams.finished = teams.finished, []
+            finished = exp.finished
             counters["episodes"] += len(finished)
             recent = (recent + finished)[-config.promote_window:]
             elapsed = time.perf_counter() - start
@@ -1141,7 +1338,9 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
             if promote:
                 counters["stage"] += 1
                 recent = []
-                teams = make_teams()
+                if collector is not None:
+                    collector.receive()  # a rollout of the finished stage: not trained on
+                start_stage()
             if counters["update"] % checkpoint_every == 0 or promote:
                 checkpoint()
     except KeyboardInterrupt:
@@ -1151,5 +1350,7 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
         bar.close()
         if writer is not None:
             writer.close()
+        if collector is not None:
+            collector.close()
     checkpoint()
     return row
