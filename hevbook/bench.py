@@ -381,6 +381,30 @@ register(Benchmark("render", _run_render, "camera images per second of every env
                    "(default 100)", requires=("cv2",)))
 
 
+def _run_perception(steps, repeats, envs, frames, progress):
+    from .perception.benchmark import bench_perception
+    return bench_perception(steps=steps, repeats=repeats, progress=progress)
+
+
+register(Benchmark("perception", _run_perception, "HEV-CVT parameters, training-step time at "
+                   "batch 4 and inference samples per second at batch 1, CPU and paper scale, "
+                   "2 threads", "timed training steps at CPU scale (default 20; a fifth of "
+                   "them at paper scale)", requires=("torch", "efficientnet_pytorch")))
+
+
+def _run_train(steps, repeats, envs, frames, progress):
+    from .marl.benchmark import bench_train
+
+    return bench_train(agent_steps=steps, env=(envs or ["push_block"])[0],
+                       frame=(frames or ["world"])[0], progress=progress)
+
+
+register(Benchmark("train", _run_train, "agent steps per second of MA-POCA beside the SB3 PPO "
+                   "baseline on the same env, encoder and rollout sizes, 2 threads",
+                   "agent steps per measurement (default: three rollouts)",
+                   requires=("torch", "stable_baselines3")))
+
+
 def run_machine_info() -> dict:
     """:func:`machine_info` with torch beside it: its version and ``torch.get_num_threads()``
     (``None`` where torch is not installed)."""

@@ -65,6 +65,10 @@ def _cmd_bench(args) -> int:
         return _bench_all(args)
     if args.what == "render":
         return _bench_render(args)
+    if args.what == "perception":
+        return _bench_perception(args)
+    if args.what == "train":
+        return _bench_train(args)
     steps = args.steps if args.steps is not None else get_profile().bench_steps
     if steps < 1:
         print(f"hevbook bench: --steps must be positive, got {steps}", file=sys.stderr)
@@ -96,6 +100,193 @@ def _cmd_collect(args) -> int:
     state = "complete" if manifest["complete"] else "incomplete"
     print(f"collect {args.env}: {manifest['samples']} samples, {manifest['episodes_recorded']} "
           f"episodes, {len(manifest['shards'])} shards ({state}) in {args.out}")
+    return 0
+
+
+def _cmd_train_perception(args) -> int:
+    import dataclasses
+
+    from .perception import HEVCVTConfig, PerceptionTrainConfig, train_perception
+    from .profiles import get_profile
+
+    profile = get_profile()
+    alpha = None if str(args.focal_alpha).lower() == "none" else float(args.focal_alpha)
+    model = HEVCVTConfig(backbone=args.backbone or profile.perception_backbone,
+                         cnn_width=args.width, dim=args.dim,
+                         rig_embedding=not args.no_rig_embedding,
+                         ray_embedding=not args.no_ray_embedding)
+    config = PerceptionTrainConfig(
+        data=args.data, target=args.target, out=args.out,
+        steps=args.steps if args.steps is not None else profile.perception_steps,
+        batch_size=args.batch_size, lr=args.lr, focal_alpha=alpha, val_fraction=args.val_fraction,
+        seed=args.seed, threads=args.threads, checkpoint_every=args.checkpoint_every,
+        max_minutes=args.max_minutes, model=model)
+    if args.resume:  # a resumed run keeps its saved config; only these may change
+        import json
+        import os
+
+        path = os.path.join(args.out, "config.json")
+        if os.path.isfile(path):
+            with open(path) as f:
+                saved = PerceptionTrainConfig.from_dict(json.load(f)["train"])
+            config = dataclasses.replace(saved, threads=args.threads,
+                                         max_minutes=args.max_minutes,
+                                         checkpoint_every=args.checkpoint_every)
+    train_perception(config, resume=args.resume, progress=not args.no_progress)
+    return 0
+
+
+def _bench_perception(args) -> int:
+    from . import bench
+    from .perception.benchmark import bench_perception
+
+    if args.steps is not None and args.steps < 1:
+        print(f"hevbook bench: --steps must be positive, got {args.steps}", file=sys.stderr)
+        return 2
+    result = bench_perception(steps=args.steps, repeats=args.repeats)
+    result["command"] = "hevbook " + " ".join(args.argv)
+    result["commit"] = bench.source_commit()
+    if args.json:
+        bench.write_json(result, args.json)
+    cpu = next(r for r in result["rows"] if r["scale"] == "cpu")
+    flag = "meets" if cpu["meets_targets"] else "misses"
+    where = f"; results in {args.json}" if args.json else ""
+    load = result["load_average_before"]
+    print(f"bench perception: CPU scale {cpu['parameters']:,} parameters, train step "
+          f"{cpu['train_step_ms_batch4']:.0f} ms (batch 4), inference "
+          f"{cpu['inference_samples_per_s_batch1']:.0f} samples/s (batch 1), "
+          f"{result['threads']} threads, load {load[0]:.2f} before: {flag} the targets{where}")
+    return 0
+
+
+def _parse_settings(pairs) -> dict:
+    """``KEY=VALUE`` pairs (VALUE as JSON, else a plain string) as a dict."""
+    import json
+
+    out = {}
+    for pair in pairs or ():
+        if "=" not in pair:
+            raise ValueError(f"--set expects KEY=VALUE, got {pair!r}")
+        key, value = pair.split("=", 1)
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _cmd_train(args) -> int:
+    import dataclasses
+    import json
+    import os
+    import signal
+    from datetime import datetime, timezone
+
+    from .bench import source_commit
+
+    if args.steps < 1:
+        raise ValueError(f"--steps must be positive, got {args.steps}")
+    settings = _parse_settings(args.set)
+    fields = dict(env=args.env, frame=args.frame, seed=args.seed, threads=args.threads)
+    if args.preset is not None:
+        fields["preset"] = args.preset
+    if args.curriculum:
+        fields["curriculum"] = tuple(args.curriculum.split(","))
+    for flag in ("n_envs", "lr", "beta"):
+        if getattr(args, flag) is not None:
+            fields[flag] = getattr(args, flag)
+    if args.trainer == "poca":
+        from .marl.poca import POCAConfig, train_poca
+
+        known = {f.name for f in dataclasses.fields(POCAConfig)}
+        unknown = sorted(set(settings) - known)
+        if unknown:
+            raise ValueError(f"unknown MA-POCA settings {unknown}; allowed: {sorted(known)}")
+        config = POCAConfig(**{**fields, **settings})
+        run = lambda: train_poca(config, args.steps, args.out, resume=args.resume,  # noqa: E731
+                                 progress=not args.no_progress,
+                                 checkpoint_every=args.checkpoint_every)
+    else:
+        from .marl.ppo_sb3 import SB3PPOConfig, train_sb3_ppo
+
+        known = {f.name for f in dataclasses.fields(SB3PPOConfig)}
+        unknown = sorted(set(settings) - known)
+        if unknown:
+            raise ValueError(f"unknown SB3 PPO settings {unknown}; allowed: {sorted(known)}")
+        if "curriculum" in fields:
+            raise ValueError("--curriculum is for --trainer poca; the SB3 baseline trains on "
+                             "one preset")
+        if "beta" in fields:  # SB3 calls the entropy bonus ent_coef
+            fields["ent_coef"] = fields.pop("beta")
+        config = SB3PPOConfig(**{**fields, **settings})
+        run = lambda: train_sb3_ppo(config, args.steps, args.out, resume=args.resume,  # noqa: E731
+                                    progress=not args.no_progress)
+    print(f"hevbook train: {args.trainer} config\n" + json.dumps(dataclasses.asdict(config),
+                                                               indent=2, sort_keys=True),
+          flush=True)
+    if not args.resume and os.path.isdir(args.out) and os.listdir(args.out):
+        raise ValueError(f"run directory {args.out!r} is not empty; allowed: a new or empty "
+                         f"directory, or --resume to continue the run in it")
+    os.makedirs(args.out, exist_ok=True)
+    log_path = os.path.join(args.out, "commands.json")
+    history = []
+    if os.path.exists(log_path):
+        with open(log_path) as f:
+            history = json.load(f)
+    history.append({"command": "hevbook " + " ".join(args.argv), "commit": source_commit(),
+                    "started": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+    from .data.format import write_atomic
+
+    write_atomic(log_path, lambda f: f.write(json.dumps(history, indent=2).encode()))
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # a killed run checkpoints like Ctrl-C
+    row = run()
+    print(f"hevbook train: {args.out} at {row.get('agent_steps')} agent steps, success "
+          f"{float(row.get('success', float('nan'))):.2f} over the last episodes")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    import json
+
+    from .bench import source_commit, write_json
+    from .marl.evaluate import evaluate_runs
+
+    result = evaluate_runs(args.runs, args.episodes, seed=args.seed,
+                           baselines=not args.no_baselines, deterministic=args.deterministic,
+                           progress=True)
+    result["command"] = "hevbook " + " ".join(args.argv)
+    result["commit"] = source_commit()
+    across = result["across_runs"]
+    print(f"across {len(args.runs)} runs (IQM [95% CI]): " + ", ".join(
+        f"{k} {v['iqm']:.2f} [{v['low']:.2f}, {v['high']:.2f}]" for k, v in across.items()))
+    if args.json:
+        write_json(result, args.json)
+        print(f"results in {args.json}")
+    return 0
+
+
+def _bench_train(args) -> int:
+    from . import bench
+    from .marl.benchmark import bench_train
+
+    if args.steps is not None and args.steps < 1:
+        print(f"hevbook bench: --steps must be positive, got {args.steps}", file=sys.stderr)
+        return 2
+    result = bench_train(agent_steps=args.steps, env=(args.env or ["push_block"])[0],
+                         frame=(args.frame or ["world"])[0])
+    result["command"] = "hevbook " + " ".join(args.argv)
+    result["commit"] = bench.source_commit()
+    if args.json:
+        bench.write_json(result, args.json)
+    where = f"; results in {args.json}" if args.json else ""
+    print(f"bench train: MA-POCA {result['poca_agent_steps_per_s']:.0f} agent steps/s, SB3 PPO "
+          f"{result['sb3_agent_steps_per_s']:.0f}, ratio {result['ratio']:.2f} (target >= "
+          f"{result['target']:g}, aim {result['aim']:g}), {result['settings']['threads']} "
+          f"threads, load {result['load_average_before'][0]:.2f} before{where}")
     return 0
 
 
@@ -185,8 +376,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "and writes one JSON file with the machine, date, command and commit.  "
                        "Examples: hevbook bench envs --steps 2000 --json bench-envs.json; "
                        "hevbook bench render --json bench-render.json; hevbook bench all")
-    p.add_argument("what", help="which benchmark: envs, render, or all (every benchmark; "
-                   "its JSON goes to results/bench/all-DATE.json unless --json says where)")
+    p.add_argument("what", help="which benchmark: envs, render, perception, train, or all (every "
+                   "benchmark; its JSON goes to results/bench/all-DATE.json unless --json "
+                   "says where)")
     p.add_argument("--steps", type=int, default=None,
                    help="env steps per measurement (default: the profile's bench_steps for "
                    "envs, 100 rendered states for render; with all, the size of each one)")
@@ -219,6 +411,93 @@ def build_parser() -> argparse.ArgumentParser:
                    help="decisions per episode before truncation (default: the env's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_collect)
+    p = sub.add_parser("train-perception", help="train HEV-CVT on a recorded perception dataset",
+                       description="Train the Herd's Eye View Cross-View Transformer to predict "
+                       "the map in one frame from every agent's camera images, K and R (never a "
+                       "pose). Writes config.json, checkpoint.pt, model.pt, history.json and "
+                       "metrics.json to --out; --resume continues an interrupted run.  Example: "
+                       "hevbook train-perception --data data/push_block --target world --out "
+                       "runs/hev_world --steps 4000")
+    p.add_argument("--data", required=True, help="the dataset directory (hevbook collect --out)")
+    p.add_argument("--target", choices=list(hevbook.FRAMES), default="world",
+                   help="the frame to predict (default world, the Herd's Eye View)")
+    p.add_argument("--out", required=True, help="the run directory")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last checkpoint, with its saved "
+                   "config (only --threads, --max-minutes and --checkpoint-every apply)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="optimiser steps of the whole run (default: the profile's "
+                   "perception_steps)")
+    p.add_argument("--batch-size", type=int, default=8, help="samples per step (default 8)")
+    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default 3e-3)")
+    p.add_argument("--focal-alpha", default="0.75",
+                   help="focal loss weight of occupied cells, or none (default 0.75)")
+    p.add_argument("--backbone", default=None, help="cnn or efficientnet-b0 .. b7 (default: "
+                   "the profile's perception_backbone)")
+    p.add_argument("--width", type=int, default=32, help="width of the cnn backbone (default 32)")
+    p.add_argument("--dim", type=int, default=128, help="model width (default 128)")
+    p.add_argument("--no-rig-embedding", action="store_true",
+                   help="leave out the embedding of each camera's slot in the rig")
+    p.add_argument("--no-ray-embedding", action="store_true",
+                   help="leave out the embedding of the pixels' ray directions (from K and R)")
+    p.add_argument("--val-fraction", type=float, default=0.1,
+                   help="share of episodes held out for validation (default 0.1)")
+    p.add_argument("--seed", type=int, default=0, help="initialisation, split and order seed")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--checkpoint-every", type=int, default=200,
+                   help="steps between checkpoints (default 200)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="stop after this many minutes of training (resumable)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train_perception)
+    p = sub.add_parser("train", help="train a team (MA-POCA, or the SB3 PPO baseline)",
+                       description="Train a team on grid observations in one frame and write "
+                       "config.json, checkpoint.pt and log.csv to --out (checkpoints every few "
+                       "updates, on Ctrl-C and on SIGTERM); --resume continues an interrupted "
+                       "run up to --steps.  Example: hevbook train --env push_block --frame "
+                       "world --preset book --seed 0 --steps 2000000 --out runs/pb_world_0")
+    p.add_argument("--env", required=True, choices=list(hevbook.ENV_NAMES), help="the env")
+    p.add_argument("--frame", choices=list(hevbook.FRAMES), default="world",
+                   help="frame of the observations and the controller (default world)")
+    p.add_argument("--seed", type=int, default=0, help="the run's seed (default 0)")
+    p.add_argument("--steps", type=int, required=True, help="agent steps of the whole run")
+    p.add_argument("--out", required=True, help="the run directory")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--trainer", choices=["poca", "sb3_ppo"], default="poca",
+                   help="MA-POCA (default) or the shared-parameter PPO of stable-baselines3")
+    p.add_argument("--preset", default=None, help="the env preset (default: the paper's task)")
+    p.add_argument("--curriculum", default=None,
+                   help="presets in order, comma-separated, e.g. stage0,stage1,stage2 (MA-POCA)")
+    p.add_argument("--n-envs", dest="n_envs", type=int, default=None,
+                   help="env copies stepped together (default: the config's)")
+    p.add_argument("--lr", type=float, default=None, help="initial learning rate")
+    p.add_argument("--beta", type=float, default=None, help="initial entropy bonus (MA-POCA)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1; use 1 whenever anything else runs)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="any other config field, VALUE as JSON (repeatable), e.g. --set "
+                   "horizon=128 --set 'env_options={\"rotate_arena\": false}'")
+    p.add_argument("--checkpoint-every", type=int, default=10,
+                   help="updates between checkpoints (default 10)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
+    from .marl.evaluate import EVAL_SEED
+    p = sub.add_parser("evaluate", help="evaluate trained runs beside random, constant and "
+                       "scripted teams",
+                       description="Play fixed evaluation episodes with each run's team and the "
+                       "baselines; print success rate, episode length (timeouts at the limit), "
+                       "the paper-style mean +- sd over successes, return and blocks delivered, "
+                       "and across runs the IQM with a 95%% stratified-bootstrap interval.  "
+                       "Example: hevbook evaluate runs/pb_world_0 runs/pb_world_1 --episodes 50")
+    p.add_argument("runs", nargs="+", help="run directories (same env, frame and preset)")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per policy (default 50)")
+    p.add_argument("--seed", type=int, default=EVAL_SEED,
+                   help=f"first evaluation seed (default {EVAL_SEED})")
+    p.add_argument("--deterministic", action="store_true",
+                   help="trained teams act greedily instead of sampling")
+    p.add_argument("--no-baselines", action="store_true", help="skip the baselines")
+    p.add_argument("--json", default=None, help="also write the results to this JSON file")
+    p.set_defaults(func=_cmd_evaluate)
     return parser
 
 
@@ -245,7 +524,8 @@ def main(argv=None) -> int:
         print(f"hevbook {args.verb}: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        hint = " (run it again with --resume to continue)" if args.verb == "collect" else ""
+        hint = (" (run it again with --resume to continue)"
+                if args.verb in ("collect", "train-perception", "train") else "")
         print(f"hevbook {args.verb}: interrupted{hint}", file=sys.stderr)
         return 130
 

@@ -39,6 +39,15 @@ class Profile:
         bench_steps: env steps per measurement in ``hevbook bench envs``.
         image_size: ``(width, height)`` of the agents' camera images (the paper's 480 x 224 in
             ``paper``; the same 15:7 aspect, smaller, on a CPU).
+        perception_episodes: episodes of the perception dataset a chapter records (Push Block,
+            ``perception_episode_steps`` decisions each).
+        perception_episode_steps: decisions per recorded episode (short episodes give more
+            varied scenes for the same number of samples).
+        perception_steps: optimiser steps of a perception training run in a chapter (and the
+            default of ``hevbook train-perception --steps``).
+        marl_steps: agent steps a chapter trains a team for, in front of the reader.
+        perception_backbone: the HEV-CVT backbone: ``"cnn"`` on a CPU, EfficientNet-B4 at the
+            paper's scale.
     """
 
     name: str
@@ -48,15 +57,26 @@ class Profile:
     animation_stride: int
     bench_steps: int
     image_size: tuple[int, int]
+    perception_episodes: int = 4
+    perception_episode_steps: int = 80
+    perception_steps: int = 20
+    perception_backbone: str = "cnn"
+    marl_steps: int = 8_192
 
 
 PROFILES: dict[str, Profile] = {
     "ci": Profile("ci", episodes=2, soak_steps=300, animation_steps=40, animation_stride=4,
-                  bench_steps=300, image_size=(120, 56)),
+                  bench_steps=300, image_size=(120, 56), perception_episodes=4,
+                  perception_episode_steps=80, perception_steps=20, marl_steps=8_192),
     "book": Profile("book", episodes=10, soak_steps=2_000, animation_steps=160,
-                    animation_stride=2, bench_steps=2_000, image_size=(120, 56)),
+                    animation_stride=2, bench_steps=2_000, image_size=(120, 56),
+                    perception_episodes=30, perception_episode_steps=80, perception_steps=250,
+                    marl_steps=500_000),
     "paper": Profile("paper", episodes=100, soak_steps=20_000, animation_steps=400,
-                     animation_stride=1, bench_steps=10_000, image_size=(480, 224)),
+                     animation_stride=1, bench_steps=10_000, image_size=(480, 224),
+                     perception_episodes=2_000, perception_episode_steps=80,
+                     perception_steps=100_000, perception_backbone="efficientnet-b4",
+                     marl_steps=15_000_000),
 }
 
 

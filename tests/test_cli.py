@@ -45,10 +45,39 @@ def test_baselines_prints_random_and_heuristic(capsys):
 
 def test_bad_input_exits_2_with_the_value(capsys):
     assert main(["bench", "renderer"]) == 2
-    assert "unknown benchmark 'renderer'; allowed: ['envs', 'render']" in capsys.readouterr().err
+    from hevbook.bench import BENCHMARKS  # every registered benchmark is offered
+    assert (f"unknown benchmark 'renderer'; allowed: {list(BENCHMARKS)}"
+            in capsys.readouterr().err)
     assert main(["bench", "envs", "--steps", "0"]) == 2
     assert "--steps must be positive, got 0" in capsys.readouterr().err
     assert main(["baselines", "--episodes", "0"]) == 2
     with pytest.raises(SystemExit) as stop:
         main(["bench", "envs", "--env", "pushblock"])
     assert stop.value.code == 2 and "invalid choice: 'pushblock'" in capsys.readouterr().err
+
+
+def test_train_resume_and_evaluate(tmp_path, capsys):
+    out = str(tmp_path / "run")
+    args = ["train", "--env", "push_block", "--preset", "tiny", "--steps", "60", "--out", out,
+            "--set", "n_envs=2", "--set", "horizon=8", "--set", "hidden=32", "--set", "embed=16",
+            "--no-progress"]
+    assert main(args) == 0
+    assert "hevbook train: poca config" in capsys.readouterr().out
+    assert main(args) == 2  # not empty, no --resume
+    assert "not empty" in capsys.readouterr().err
+    assert main(args[:6] + ["120"] + args[7:] + ["--resume"]) == 0
+    with open(f"{out}/commands.json") as f:
+        commands = json.load(f)
+    assert len(commands) == 2 and "--resume" in commands[1]["command"]
+    path = tmp_path / "eval.json"
+    assert main(["evaluate", out, "--episodes", "2", "--json", str(path)]) == 0
+    result = json.loads(path.read_text())
+    assert set(result["baselines"]) == {"random", "constant", "heuristic"}
+    assert result["runs"][out]["summary"]["episodes"] == 2
+    assert result["preset"] == "tiny" and result["limit"] == 50
+    assert main(["train", "--env", "push_block", "--steps", "10", "--out", str(tmp_path / "x"),
+                 "--set", "horizon=0"]) == 2
+    assert "horizon must be a positive integer" in capsys.readouterr().err
+    assert main(["train", "--env", "push_block", "--steps", "10", "--out", str(tmp_path / "y"),
+                 "--set", "horizn=3"]) == 2
+    assert "unknown MA-POCA settings ['horizn']" in capsys.readouterr().err
