@@ -226,3 +226,15 @@ def test_the_collector_process_trains_and_resumes(tmp_path):
     assert rows[-1]["agent_steps"] > rows[0]["agent_steps"]
     row2 = train_poca(config, 200, out, resume=True, progress=False)
     assert row2["update"] > row["update"] and row2["agent_steps"] >= 200
+
+
+def test_bench_train_measures_both_trainers_in_one_run():
+    from hevbook.marl.benchmark import bench_train
+
+    result = bench_train(agent_steps=64, threads=1, preset="tiny", progress=False, n_envs=2,
+                         horizon=16, minibatch=32)
+    trainers = [r["trainer"] for r in result["rows"]]
+    assert trainers == ["poca", "sb3_ppo", "poca"]
+    assert all(r["agent_steps_per_s"] > 0 for r in result["rows"])
+    poca = min(r["agent_steps_per_s"] for r in result["rows"] if r["trainer"] == "poca")
+    assert result["ratio"] == pytest.approx(poca / result["sb3_agent_steps_per_s"])

@@ -78,3 +78,26 @@ def test_bad_input_is_refused_with_the_value():
         probability_of_improvement([[1]], [[1], [2]])
     with pytest.raises(ValueError, match=r"must lie in \[0, 100\], got min 5.0 and max 150.0"):
         episode_summary([5, 150], [True, False], limit=100)
+
+
+def test_curve_band_lines_up_runs_of_different_lengths(tmp_path):
+    import matplotlib
+    matplotlib.use("Agg")
+    from hevbook.marl.plots import curve_band, plot_intervals, plot_learning_curves, read_log
+
+    path = tmp_path / "log.csv"
+    path.write_text("update,agent_steps,delivered,preset\n1,100,,a\n2,200,0.5,a\n3,300,1.0,b\n")
+    log = read_log(str(tmp_path))
+    assert np.isnan(log["delivered"][0]) and log["preset"][2] == "b"
+    a = {"agent_steps": np.array([0.0, 100.0]), "delivered": np.array([0.0, 1.0])}
+    b = {"agent_steps": np.array([0.0, 50.0, 200.0]), "delivered": np.array([0.0, 1.0, 1.0])}
+    band = curve_band([a, b], "delivered", points=3)
+    np.testing.assert_allclose(band["x"], [0, 50, 100])
+    np.testing.assert_allclose(band["iqm"], [0.0, 0.75, 1.0])  # mean of two runs
+    assert (band["low"] <= band["iqm"] + 1e-12).all()
+    assert (band["iqm"] <= band["high"] + 1e-12).all()
+    with pytest.raises(ValueError, match="do not overlap"):
+        curve_band([a, {"agent_steps": np.array([150.0, 200.0]),
+                        "delivered": np.array([0.0, 1.0])}], "delivered")
+    plot_learning_curves({"x": [a, b]})
+    plot_intervals({"x": [0.1, 0.2, 0.3]})

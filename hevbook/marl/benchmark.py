@@ -2,7 +2,9 @@
 
 Both trainers learn on the same env (Push Block's ``book`` preset, world frame by default) with
 the same grid encoder (:class:`~hevbook.marl.networks.GridEncoder`, 256 wide), the same rollout
-(32 env copies x 64 decisions), minibatch (1,024 agent steps), epochs (3) and torch threads.
+(32 env copies x 64 decisions), minibatch (1,024 agent steps), epochs (3) and cores: SB3 as one
+process with two torch threads, MA-POCA as its learner and its collector process
+(:class:`~hevbook.marl.poca.AsyncCollector`), one thread each.
 A figure is agent steps per second of the whole learner: collecting the rollout and the updates,
 from the first rollout on (building the networks and the first resets excluded). MA-POCA is
 measured before and after SB3 and its slower figure kept, so a machine whose load changes during
@@ -26,38 +28,52 @@ def measure_poca_throughput(config, agent_steps: int) -> dict:
 
     Args:
         config: a :class:`~hevbook.marl.poca.POCAConfig`.
-        agent_steps: how many agent steps to train (rounded up to whole rollouts).
+        agent_steps: how many agent steps to time (rounded up to whole rollouts; one rollout
+            more is trained first and not timed).
 
     Returns:
-        ``{"trainer", "threads", "agent_steps", "seconds", "agent_steps_per_s"}``.
+        ``{"trainer", "threads", "processes", "agent_steps", "seconds",
+        "agent_steps_per_s"}``.
     """
-    from .poca import train_poca
+    from .poca import make_stage_env, train_poca
 
     threads_before = torch.get_num_threads()
-    walls = []
+    rows = []
     try:
         with tempfile.TemporaryDirectory() as out:
-            row = train_poca(config, agent_steps, os.path.join(out, "run"), progress=False,
-                             checkpoint_every=10**9,
-                             on_update=lambda r: walls.append(r["wall_s"]))
+            # one rollout more than asked: the first update, which waits for the collector
+            # process to start, is left out of the figure
+            per_rollout = config.n_envs * config.horizon * len(
+                make_stage_env(config, config.stages()[0]).possible_agents)
+            train_poca(config, agent_steps + per_rollout, os.path.join(out, "run"),
+                       progress=False, checkpoint_every=10**9, on_update=rows.append)
     finally:
         torch.set_num_threads(threads_before)
-    return {"trainer": "poca", "threads": config.threads, "agent_steps": int(row["agent_steps"]),
-            "seconds": walls[-1], "agent_steps_per_s": row["agent_steps"] / walls[-1]}
+    steps = rows[-1]["agent_steps"] - rows[0]["agent_steps"]
+    seconds = rows[-1]["wall_s"] - rows[0]["wall_s"]
+    return {"trainer": "poca", "threads": config.threads,
+            "processes": 2 if config.collector_process else 1, "agent_steps": int(steps),
+            "seconds": seconds, "agent_steps_per_s": steps / seconds}
 
 
 def bench_train(agent_steps: int | None = None, threads: int = 2, env: str = "push_block",
-                frame: str = "world", preset: str = "book", progress: bool = True) -> dict:
+                frame: str = "world", preset: str = "book", progress: bool = True,
+                n_envs: int = 32, horizon: int = 64, minibatch: int = 1024) -> dict:
     """MA-POCA and SB3 PPO throughput on the same env and sizes, measured in one run.
 
     Args:
         agent_steps: agent steps per measurement (default: three rollouts, 12,288 on the book
             preset).
-        threads: torch threads of both trainers (2: both cores of the reference machine).
+        threads: cores for each trainer (2: both cores of the reference machine): SB3 gets
+            that many torch threads; MA-POCA, with 2 or more, its collector process beside the
+            learner, one thread each.
         env: the env.
         frame: the frame.
         preset: the env preset.
         progress: print a line per measurement.
+        n_envs: env copies of both trainers.
+        horizon: decisions per copy per rollout.
+        minibatch: agent steps per gradient step.
 
     Returns:
         ``{"benchmark", "machine", "settings", "rows", "ratio", "target", "aim",
@@ -74,15 +90,18 @@ def bench_train(agent_steps: int | None = None, threads: int = 2, env: str = "pu
 
     if threads < 1:
         raise ValueError(f"threads must be positive, got {threads!r}")
-    n_envs, horizon, minibatch, epochs, hidden = 32, 64, 1024, 3, 256
+    epochs, hidden = 3, 256
     n_agents = hevbook.make_env(env, preset=preset).n_agents
     if agent_steps is None:
         agent_steps = 3 * n_envs * horizon * n_agents
     if agent_steps < 1:
         raise ValueError(f"agent_steps must be positive, got {agent_steps!r}")
     load = os.getloadavg()
+    # MA-POCA spends its cores as two processes of one thread (the collector plays while the
+    # learner updates), SB3 as one process of `threads` threads
     poca = POCAConfig(env=env, frame=frame, preset=preset, n_envs=n_envs, horizon=horizon,
-                      minibatch=minibatch, epochs=epochs, hidden=hidden, threads=threads)
+                      minibatch=minibatch, epochs=epochs, hidden=hidden, threads=1,
+                      collector_process=threads >= 2)
     sb3 = SB3PPOConfig(env=env, frame=frame, preset=preset, n_envs=n_envs, n_steps=horizon,
                        batch_size=minibatch, n_epochs=epochs, hidden=hidden, threads=threads)
     rows = []
@@ -102,7 +121,9 @@ def bench_train(agent_steps: int | None = None, threads: int = 2, env: str = "pu
     return {"benchmark": "train", "machine": machine_info(), "load_average_before": load,
             "settings": {"env": env, "frame": frame, "preset": preset, "n_envs": n_envs,
                          "horizon": horizon, "minibatch": minibatch, "epochs": epochs,
-                         "hidden": hidden, "threads": threads, "agent_steps": agent_steps},
+                         "hidden": hidden, "threads": threads, "agent_steps": agent_steps,
+                         "poca_processes": 2 if poca.collector_process else 1,
+                         "poca_threads_per_process": 1, "sb3_threads": threads},
             "rows": rows, "poca_agent_steps_per_s": poca_rate,
             "sb3_agent_steps_per_s": sb3_rate, "ratio": poca_rate / sb3_rate,
             "target": TRAIN_TARGET, "aim": TRAIN_AIM}
