@@ -82,6 +82,7 @@ def test_bad_input_is_refused_with_the_value():
 
 def test_curve_band_lines_up_runs_of_different_lengths(tmp_path):
     import matplotlib
+
     matplotlib.use("Agg")
     from hevbook.marl.plots import curve_band, plot_intervals, plot_learning_curves, read_log
 

@@ -199,9 +199,9 @@ class PushBlockEnv(ArenaEnv):
         """Centres in ``[-half_square, half_square]^2``, each clear of the others (Chebyshev
         distance at least the sum of their clearance radii) and each at most ``limits[i]``
         along ``normal`` (towards the goal); an object with a band ``(lo, hi)`` has its
-        coordinate along ``normal`` drawn uniformly from the band instead. An object that finds no place within ``tries``
-        draws starts the whole layout again, up to ``layouts`` times: early objects can take
-        the room the later ones need."""
+        coordinate along ``normal`` drawn uniformly from the band instead. An object that finds
+        no place within ``tries`` draws starts the whole layout again, up to ``layouts`` times:
+        early objects can take the room the later ones need."""
         for _ in range(layouts):
             placed = []
             for r, limit, band in zip(radii, limits, bands):
