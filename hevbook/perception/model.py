@@ -1,0 +1,469 @@
+"""HEV-CVT: a Cross-View Transformer that predicts the world-centric map from all agents' cameras.
+
+The model follows the Cross-View Transformer (Zhou and Krähenbühl 2022) as the Herd's Eye View
+paper adapts it (REFERENCE.md section 8), with the one change the task forces: the agents'
+positions are unknown, so nothing in the model says where a camera stands.
+
+Inputs, per sample: every camera's image, its intrinsics ``K`` and its rotation ``R`` (camera
+to agent body), and which cameras hold a live agent's view. Never a pose.
+
+1. **Backbone.** Each image goes through the same CNN, tapped at strides 8 and 16
+   (:class:`SmallCNN` at CPU scale, :class:`EfficientNetBackbone` at paper scale).
+2. **Keys and values.** At each scale the features are projected to the model width ``dim``:
+   once for the values, once for the keys. Three embeddings are added to the keys:
+
+   * the *camera embedding*, an MLP of the flattened ``R`` (REFERENCE.md section 8);
+   * the *ray embedding* (**design**): for every feature-map pixel, the direction of its viewing
+     ray in the agent's body frame, ``R K^-1 (u, v, 1)``, normalised and mapped linearly to
+     ``dim``. This is how the intrinsics enter: CVT's image embedding without the camera
+     position, which is unknown here. A probe on Push Block found it helped on agents;
+   * optionally the *rig embedding* (**design**): a learned vector for each camera slot
+     ``c = agent * cameras_per_agent + k`` of the dataset's fixed layout. ``R`` is the same
+     for every agent's left camera, so without it the model cannot tell which images share an
+     agent (and so a viewpoint); the slot says nothing about where that agent is.
+3. **Queries.** A learned map embedding of ``(map_h / 8) x (map_w / 8)`` cells, used directly
+   (no camera-position term).
+4. **Cross-view attention**, two rounds, one per scale: ``heads x head_dim`` multi-head
+   attention whose softmax runs jointly over all cameras' keys (a dead agent's cameras are
+   masked out), then a residual MLP and two residual bottleneck conv blocks on the query map.
+5. **Decoder.** Three blocks of (bilinear x2, conv 3x3, BN, ReLU, conv 1x1, BN) with a residual
+   from the encoder output, ``8 x 8 -> 64 x 64`` (``8 x 16 -> 64 x 128``), then a head of one
+   logit map per class.
+
+Example::
+
+    from hevbook.perception import HEVCVT, HEVCVTConfig
+    model = HEVCVT(HEVCVTConfig(classes=3, map_size=(64, 64), n_cameras=6))
+    logits = model(images, intrinsics, rotations, camera_valid)  # (B, 3, 64, 64)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+#: the backbones :class:`HEVCVTConfig` accepts.
+BACKBONES = ("cnn",) + tuple(f"efficientnet-b{i}" for i in range(8))
+
+
+def _positive_int(name, value):
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+@dataclass
+class HEVCVTConfig:
+    """Every size of an :class:`HEVCVT` (saved beside each checkpoint as JSON).
+
+    Attributes:
+        classes: ground-truth channels, one logit map each (3 for Push Block).
+        map_size: ``(rows, columns)`` of the predicted map (64 x 64; 64 x 128 for Planar
+            Construction); both multiples of 8.
+        n_cameras: cameras per sample (agents x cameras per agent), for the rig embedding.
+        backbone: ``"cnn"`` (:class:`SmallCNN`, CPU scale) or ``"efficientnet-b0"`` ..
+            ``"efficientnet-b7"`` (:class:`EfficientNetBackbone`, randomly initialised; B4 at
+            paper scale).
+        cnn_width: channels of the first :class:`SmallCNN` stage (doubled at stride 16).
+        dim: model width: keys, values and queries (CVT's 128).
+        heads: attention heads.
+        head_dim: dimensions per head (``heads * head_dim`` is the attention width).
+        camera_hidden: hidden width of the MLP of ``R`` (REFERENCE.md section 8's D = 64).
+        ray_embedding: add the embedding of each feature pixel's ray direction to the keys.
+        rig_embedding: add a learned embedding of the camera slot to the keys.
+        decoder_channels: channels of the three upsampling blocks.
+    """
+
+    classes: int = 3
+    map_size: tuple[int, int] = (64, 64)
+    n_cameras: int = 6
+    backbone: str = "cnn"
+    cnn_width: int = 32
+    dim: int = 128
+    heads: int = 4
+    head_dim: int = 32
+    camera_hidden: int = 64
+    ray_embedding: bool = True
+    rig_embedding: bool = True
+    decoder_channels: tuple[int, int, int] = field(default=(128, 64, 32))
+
+    def __post_init__(self):
+        self.map_size = tuple(self.map_size)
+        self.decoder_channels = tuple(self.decoder_channels)
+        for name in ("classes", "n_cameras", "cnn_width", "dim", "heads", "head_dim",
+                     "camera_hidden"):
+            _positive_int(name, getattr(self, name))
+        if len(self.map_size) != 2 or any(isinstance(v, bool) or not isinstance(v, int)
+                                          or v < 8 or v % 8 for v in self.map_size):
+            raise ValueError(f"map_size must be (rows, columns), multiples of 8, got "
+                             f"{self.map_size!r}")
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {self.backbone!r}; allowed: {list(BACKBONES)}")
+        if len(self.decoder_channels) != 3:
+            raise ValueError(f"decoder_channels must be three integers, got "
+                             f"{self.decoder_channels!r}")
+        for c in self.decoder_channels:
+            _positive_int("decoder_channels", c)
+        for name in ("ray_embedding", "rig_embedding"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+
+    @property
+    def query_size(self) -> tuple[int, int]:
+        """``(rows, columns)`` of the learned map embedding: the map size over 8."""
+        return self.map_size[0] // 8, self.map_size[1] // 8
+
+    def to_dict(self) -> dict:
+        """The config as plain JSON values.
+
+        Returns:
+            A dict of field name -> value (tuples as lists).
+        """
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "HEVCVTConfig":
+        """Rebuild a config from :meth:`to_dict`'s output.
+
+        Args:
+            values: field name -> value.
+
+        Returns:
+            The :class:`HEVCVTConfig`.
+
+        Raises:
+            ValueError: for an unknown field or a bad value.
+        """
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"unknown HEVCVTConfig fields {unknown}; allowed: {sorted(names)}")
+        return cls(**values)
+
+    def __str__(self) -> str:
+        return "HEVCVTConfig " + json.dumps(self.to_dict())
+
+
+def _conv_bn_relu(c_in, c_out, stride=1):
+    return nn.Sequential(nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out),
+                         nn.ReLU(inplace=True))
+
+
+class SmallCNN(nn.Module):
+    """A plain CNN backbone for CPU scale: four stride-2 stages of two 3x3 conv-BN-ReLU layers,
+    tapped at strides 8 and 16.
+
+    Args:
+        width: channels at stride 2 and 4; ``2 x width`` at stride 8, ``4 x width`` at 16.
+
+    Attributes:
+        channels: ``(channels at stride 8, channels at stride 16)``.
+    """
+
+    def __init__(self, width: int = 32):
+        super().__init__()
+        w = width
+        self.stage8 = nn.Sequential(_conv_bn_relu(3, w, 2), _conv_bn_relu(w, w, 2),
+                                    _conv_bn_relu(w, w), _conv_bn_relu(w, 2 * w, 2),
+                                    _conv_bn_relu(2 * w, 2 * w))
+        self.stage16 = nn.Sequential(_conv_bn_relu(2 * w, 4 * w, 2), _conv_bn_relu(4 * w, 4 * w))
+        self.channels = (2 * w, 4 * w)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Features at strides 8 and 16.
+
+        Args:
+            x: images ``(N, 3, H, W)`` in [0, 1].
+
+        Returns:
+            ``[features at stride 8, features at stride 16]``.
+        """
+        f8 = self.stage8(x)
+        return [f8, self.stage16(f8)]
+
+
+class EfficientNetBackbone(nn.Module):
+    """EfficientNet (efficientnet-pytorch, randomly initialised) cut after its stride-16
+    stage, tapped at strides 8 and 16 as CVT taps it.
+
+    ImageNet weights cannot be downloaded here, so the network starts from ``from_name``'s
+    random initialisation; the blocks after the stride-16 tap are dropped.
+
+    Args:
+        name: ``"efficientnet-b0"`` .. ``"efficientnet-b7"``.
+
+    Attributes:
+        channels: ``(channels at stride 8, channels at stride 16)``.
+    """
+
+    def __init__(self, name: str = "efficientnet-b4"):
+        super().__init__()
+        from efficientnet_pytorch import EfficientNet
+
+        if name not in BACKBONES[1:]:
+            raise ValueError(f"unknown EfficientNet {name!r}; allowed: {list(BACKBONES[1:])}")
+        net = EfficientNet.from_name(name)
+        self.stem = nn.Sequential(net._conv_stem, net._bn0, net._swish)
+        self.drop_connect_rate = net._global_params.drop_connect_rate or 0.0
+        self.n_blocks = len(net._blocks)
+        stride, taps, channels = 2, {}, {}
+        for idx, block in enumerate(net._blocks):
+            s = block._block_args.stride
+            s = int(s[0] if isinstance(s, (list, tuple)) else s)
+            if s > 1 and stride in (8, 16):
+                taps[stride] = idx - 1
+                channels[stride] = net._blocks[idx - 1]._block_args.output_filters
+            stride *= s
+            if 16 in taps:
+                break
+        self.blocks = nn.ModuleList(net._blocks[:taps[16] + 1])
+        self.taps = (taps[8], taps[16])
+        self.channels = (int(channels[8]), int(channels[16]))
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Features at strides 8 and 16.
+
+        Args:
+            x: images ``(N, 3, H, W)`` in [0, 1].
+
+        Returns:
+            ``[features at stride 8, features at stride 16]``.
+        """
+        x = self.stem(x)
+        out = []
+        for idx, block in enumerate(self.blocks):
+            rate = self.drop_connect_rate * idx / self.n_blocks if self.drop_connect_rate else None
+            x = block(x, drop_connect_rate=rate)
+            if idx in self.taps:
+                out.append(x)
+        return out
+
+
+def ray_directions(intrinsics: torch.Tensor, rotations: torch.Tensor, image_hw: tuple[int, int],
+                   feature_hw: tuple[int, int]) -> torch.Tensor:
+    """The unit direction, in the agent's body frame, of the ray through the centre of every
+    feature-map pixel: ``R K^-1 (u, v, 1)``, normalised.
+
+    Args:
+        intrinsics: ``K``, ``(..., 3, 3)`` in pixels of the image.
+        rotations: ``R`` camera to body, ``(..., 3, 3)``.
+        image_hw: ``(H, W)`` of the image ``K`` refers to.
+        feature_hw: ``(h, w)`` of the feature map.
+
+    Returns:
+        ``(..., 3, h, w)`` unit vectors.
+    """
+    (H, W), (h, w) = image_hw, feature_hw
+    device, dtype = intrinsics.device, intrinsics.dtype
+    # the centre of feature cell (i, j) in image pixels (pixel centres at integers)
+    u = (torch.arange(w, device=device, dtype=dtype) + 0.5) * (W / w) - 0.5
+    v = (torch.arange(h, device=device, dtype=dtype) + 0.5) * (H / h) - 0.5
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    pixels = torch.stack([uu, vv, torch.ones_like(uu)]).reshape(3, h * w)
+    rays = rotations @ torch.linalg.inv(intrinsics) @ pixels  # (..., 3, h*w)
+    rays = rays / rays.norm(dim=-2, keepdim=True)
+    return rays.reshape(*rays.shape[:-1], h, w)
+
+
+class CrossViewAttention(nn.Module):
+    """One round of cross-view attention: map queries attend to the keys of every camera at
+    once, then a residual MLP and two residual bottleneck conv blocks refine the query map.
+
+    Args:
+        feature_channels: channels of this scale's backbone features.
+        config: the model's :class:`HEVCVTConfig`.
+    """
+
+    def __init__(self, feature_channels: int, config: HEVCVTConfig):
+        super().__init__()
+        dim, inner = config.dim, config.heads * config.head_dim
+        self.heads, self.head_dim = config.heads, config.head_dim
+        self.key_proj = nn.Sequential(nn.BatchNorm2d(feature_channels), nn.ReLU(),
+                                      nn.Conv2d(feature_channels, dim, 1, bias=False))
+        self.value_proj = nn.Sequential(nn.BatchNorm2d(feature_channels), nn.ReLU(),
+                                        nn.Conv2d(feature_channels, dim, 1, bias=False))
+        self.ray_embed = nn.Conv2d(3, dim, 1, bias=False) if config.ray_embedding else None
+        self.norm_q, self.norm_k, self.norm_v = (nn.LayerNorm(dim) for _ in range(3))
+        self.to_q = nn.Linear(dim, inner)
+        self.to_k = nn.Linear(dim, inner)
+        self.to_v = nn.Linear(dim, inner)
+        self.proj = nn.Linear(inner, dim)
+        self.prenorm = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+        self.postnorm = nn.LayerNorm(dim)
+        self.conv_blocks = nn.ModuleList(_Bottleneck(dim) for _ in range(2))
+
+    def forward(self, queries: torch.Tensor, features: torch.Tensor, camera_keys: torch.Tensor,
+                rays: torch.Tensor | None, camera_valid: torch.Tensor) -> torch.Tensor:
+        """Update the query map from one scale of every camera's features.
+
+        Args:
+            queries: ``(B, dim, qh, qw)``.
+            features: ``(B * N, C, h, w)`` backbone features of the ``N`` cameras.
+            camera_keys: ``(B, N, dim)``, the per-camera embeddings (of ``R``, and of the slot).
+            rays: ``(B, N, 3, h, w)`` ray directions, or ``None`` without the ray embedding.
+            camera_valid: bool ``(B, N)``; invalid cameras get no attention.
+
+        Returns:
+            The new queries, ``(B, dim, qh, qw)``.
+        """
+        B, dim, qh, qw = queries.shape
+        N = camera_keys.shape[1]
+        h, w = features.shape[-2:]
+        keys = self.key_proj(features)
+        if self.ray_embed is not None:
+            keys = keys + self.ray_embed(rays.flatten(0, 1))
+        keys = keys.view(B, N, dim, h * w) + camera_keys.unsqueeze(-1)
+        keys = keys.permute(0, 1, 3, 2).reshape(B, N * h * w, dim)
+        values = self.value_proj(features).view(B, N, dim, h * w)
+        values = values.permute(0, 1, 3, 2).reshape(B, N * h * w, dim)
+        x = queries.flatten(2).transpose(1, 2)  # (B, Q, dim)
+        q = self.to_q(self.norm_q(x)).view(B, -1, self.heads, self.head_dim).transpose(1, 2)
+        k = self.to_k(self.norm_k(keys)).view(B, -1, self.heads, self.head_dim).transpose(1, 2)
+        v = self.to_v(self.norm_v(values)).view(B, -1, self.heads, self.head_dim).transpose(1, 2)
+        # one softmax over the keys of all cameras; a dead agent's cameras are left out
+        mask = camera_valid.repeat_interleave(h * w, dim=1)[:, None, None, :]
+        attended = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        attended = attended.transpose(1, 2).reshape(B, -1, self.heads * self.head_dim)
+        x = x + self.proj(attended)
+        x = x + self.mlp(self.prenorm(x))
+        x = self.postnorm(x).transpose(1, 2).reshape(B, dim, qh, qw)
+        for block in self.conv_blocks:
+            x = block(x)
+        return x
+
+
+class _Bottleneck(nn.Module):
+    """A residual bottleneck block (1x1 down, 3x3, 1x1 up), as in CVT's refinement."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        mid = max(dim // 4, 8)
+        self.body = nn.Sequential(
+            nn.Conv2d(dim, mid, 1, bias=False), nn.BatchNorm2d(mid), nn.ReLU(inplace=True),
+            nn.Conv2d(mid, mid, 3, padding=1, bias=False), nn.BatchNorm2d(mid),
+            nn.ReLU(inplace=True), nn.Conv2d(mid, dim, 1, bias=False), nn.BatchNorm2d(dim))
+
+    def forward(self, x):
+        return F.relu(x + self.body(x))
+
+
+class _DecoderBlock(nn.Module):
+    """Bilinear x2, conv 3x3, BN, ReLU, conv 1x1, BN, plus a residual from the encoder output."""
+
+    def __init__(self, c_in: int, c_out: int, skip: int):
+        super().__init__()
+        self.conv = nn.Sequential(
+            nn.Upsample(scale_factor=2, mode="bilinear", align_corners=True),
+            nn.Conv2d(c_in, c_out, 3, padding=1, bias=False), nn.BatchNorm2d(c_out),
+            nn.ReLU(inplace=True), nn.Conv2d(c_out, c_out, 1, bias=False), nn.BatchNorm2d(c_out))
+        self.skip = nn.Conv2d(skip, c_out, 1)
+
+    def forward(self, x, encoded):
+        x = self.conv(x)
+        up = F.interpolate(self.skip(encoded), size=x.shape[-2:], mode="bilinear",
+                           align_corners=False)
+        return F.relu(x + up)
+
+
+class HEVCVT(nn.Module):
+    """The Herd's Eye View Cross-View Transformer (see the module docstring for the design).
+
+    Args:
+        config: the sizes; default :class:`HEVCVTConfig` ``()`` (Push Block at CPU scale).
+
+    Attributes:
+        config: the :class:`HEVCVTConfig`.
+        backbone: the image backbone (:class:`SmallCNN` or :class:`EfficientNetBackbone`).
+        map_embedding: the learned queries, ``(dim, map_h / 8, map_w / 8)``.
+    """
+
+    def __init__(self, config: HEVCVTConfig | None = None):
+        super().__init__()
+        config = HEVCVTConfig() if config is None else config
+        if not isinstance(config, HEVCVTConfig):
+            raise ValueError(f"config must be an HEVCVTConfig, got {type(config).__name__}")
+        self.config = config
+        dim = config.dim
+        self.backbone = (SmallCNN(config.cnn_width) if config.backbone == "cnn"
+                         else EfficientNetBackbone(config.backbone))
+        qh, qw = config.query_size
+        self.map_embedding = nn.Parameter(torch.randn(dim, qh, qw) / math.sqrt(dim))
+        self.camera_embed = nn.Sequential(nn.Linear(9, config.camera_hidden), nn.ReLU(),
+                                          nn.Linear(config.camera_hidden, dim))
+        self.rig_embed = (nn.Parameter(torch.zeros(config.n_cameras, dim))
+                          if config.rig_embedding else None)
+        self.cross_views = nn.ModuleList(CrossViewAttention(c, config)
+                                         for c in self.backbone.channels)
+        c1, c2, c3 = config.decoder_channels
+        self.decoder = nn.ModuleList([_DecoderBlock(dim, c1, dim), _DecoderBlock(c1, c2, dim),
+                                      _DecoderBlock(c2, c3, dim)])
+        self.head = nn.Sequential(nn.Conv2d(c3, c3, 3, padding=1, bias=False),
+                                  nn.BatchNorm2d(c3), nn.ReLU(inplace=True),
+                                  nn.Conv2d(c3, config.classes, 1))
+
+    def parameter_count(self) -> int:
+        """Trainable parameters.
+
+        Returns:
+            The number of trainable scalars.
+        """
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, rotations: torch.Tensor,
+                camera_valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Predict the map's logits from every camera of each sample (no pose anywhere).
+
+        Args:
+            images: float ``(B, N, 3, H, W)`` in [0, 1].
+            intrinsics: ``K`` of each camera, ``(B, N, 3, 3)``.
+            rotations: ``R`` camera to body of each camera, ``(B, N, 3, 3)``.
+            camera_valid: bool ``(B, N)``, False for a removed agent's cameras (default all
+                valid).
+
+        Returns:
+            Logits ``(B, classes, map_h, map_w)``; the sigmoid gives the probability that a
+            cell is occupied by each class.
+
+        Raises:
+            ValueError: for inputs of the wrong shape, or a camera count other than the
+                config's ``n_cameras`` while the rig embedding is on.
+        """
+        if images.dim() != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be (batch, cameras, 3, H, W), got "
+                             f"{tuple(images.shape)}")
+        B, N, _, H, W = images.shape
+        for name, t in (("intrinsics", intrinsics), ("rotations", rotations)):
+            if tuple(t.shape) != (B, N, 3, 3):
+                raise ValueError(f"{name} must be ({B}, {N}, 3, 3) for these images, got "
+                                 f"{tuple(t.shape)}")
+        if self.rig_embed is not None and N != self.config.n_cameras:
+            raise ValueError(f"this model's rig embedding knows {self.config.n_cameras} cameras, "
+                             f"the input has {N}")
+        if camera_valid is None:
+            camera_valid = torch.ones(B, N, dtype=torch.bool, device=images.device)
+        elif tuple(camera_valid.shape) != (B, N):
+            raise ValueError(f"camera_valid must be ({B}, {N}), got {tuple(camera_valid.shape)}")
+        camera_valid = camera_valid.bool()
+        # a sample with no live camera would have nothing to attend to: let it attend to all
+        camera_valid = camera_valid | ~camera_valid.any(dim=1, keepdim=True)
+        features = self.backbone(images.flatten(0, 1))
+        camera_keys = self.camera_embed(rotations.flatten(-2))  # (B, N, dim)
+        if self.rig_embed is not None:
+            camera_keys = camera_keys + self.rig_embed
+        x = self.map_embedding.expand(B, *self.map_embedding.shape)
+        for cross_view, feats in zip(self.cross_views, features):
+            rays = None
+            if self.config.ray_embedding:
+                rays = ray_directions(intrinsics, rotations, (H, W), tuple(feats.shape[-2:]))
+            x = cross_view(x, feats, camera_keys, rays, camera_valid)
+        encoded, y = x, x
+        for block in self.decoder:
+            y = block(y, encoded)
+        return self.head(y)

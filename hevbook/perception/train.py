@@ -1,0 +1,488 @@
+"""Training and evaluating HEV-CVT on a recorded perception dataset (``hevbook train-perception``).
+
+One loop, readable top to bottom, every hyperparameter in :class:`PerceptionTrainConfig`:
+
+* the dataset is split by episode (:func:`~hevbook.data.dataset.split_by_episode`), so
+  validation scenes come from episodes never trained on;
+* the sigmoid focal loss (:func:`~hevbook.perception.losses.sigmoid_focal_loss`, gamma 2,
+  alpha 0.75 by default), AdamW, a one-cycle schedule over the run's ``steps`` (warm-up 30 %,
+  div 10, final div 10) and gradient clipping at norm 5 (REFERENCE.md section 8);
+* validation after every epoch and at the end: IoU at 0.4 pooled and per class, and at 0.5
+  (:mod:`hevbook.perception.metrics`);
+* the run directory (``out``) holds ``config.json`` (this config and the model's, written at the
+  start and printed), ``checkpoint.pt`` (model, optimiser, schedule and step, rewritten every
+  ``checkpoint_every`` steps, at each epoch end, at the end and on an interruption),
+  ``model.pt`` (the final weights alone, a ``state_dict``), ``history.json`` (losses and each
+  validation) and ``metrics.json`` (the final validation, wall time, threads). Every file is
+  written atomically and loads with ``torch.load(..., weights_only=True)``.
+
+A run is reproducible: the seed fixes the model's initialisation, the split and every epoch's
+order (a :class:`~hevbook.data.dataset.ShardGroupedSampler` seeded by seed and epoch), so a run
+resumed with ``resume=True`` continues at the batch it stopped before and ends with the same
+weights as one that ran straight through.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from ..data import ShardGroupedSampler, open_dataset, split_by_episode
+from ..data.format import TARGET_FRAMES, write_atomic
+from .losses import sigmoid_focal_loss
+from .metrics import THRESHOLDS, IoUMeter
+from .model import HEVCVT, HEVCVTConfig
+
+#: the files of a run directory.
+CONFIG_NAME, CHECKPOINT_NAME, MODEL_NAME = "config.json", "checkpoint.pt", "model.pt"
+HISTORY_NAME, METRICS_NAME = "history.json", "metrics.json"
+#: fields that may change when a run is resumed (they do not change what is computed).
+RESUMABLE_CHANGES = ("threads", "max_minutes", "checkpoint_every")
+
+
+@dataclass
+class PerceptionTrainConfig:
+    """Every hyperparameter of a perception training run (saved as ``config.json``).
+
+    Attributes:
+        data: the dataset directory (``hevbook collect --out``).
+        target: the frame to predict: ``"world"``, ``"ego"`` or ``"ego_forward"``.
+        out: the run directory.
+        steps: optimiser steps of the whole run (the one-cycle schedule spans them).
+        batch_size: samples per step.
+        lr: the schedule's peak learning rate.
+        weight_decay: AdamW's weight decay.
+        pct_start: share of the steps spent warming up.
+        div_factor: the schedule starts at ``lr / div_factor``.
+        final_div_factor: and ends at ``lr / div_factor / final_div_factor``.
+        grad_clip: gradient-norm clipping.
+        focal_gamma: focal loss exponent.
+        focal_alpha: focal loss positive weight, or ``None`` for none.
+        val_fraction: share of episodes held out for validation.
+        val_batch_size: samples per validation batch.
+        seed: initialisation, split and data order.
+        threads: torch threads (``torch.set_num_threads``).
+        checkpoint_every: steps between checkpoints.
+        max_minutes: stop this invocation (checkpointed, resumable) after so many minutes of
+            training; ``None`` for no limit.
+        model: the model's sizes; ``classes``, ``map_size`` and ``n_cameras`` are taken from the
+            dataset.
+    """
+
+    data: str
+    target: str = "world"
+    out: str = "runs/perception"
+    steps: int = 2000
+    batch_size: int = 8
+    lr: float = 3e-3
+    weight_decay: float = 1e-7
+    pct_start: float = 0.3
+    div_factor: float = 10.0
+    final_div_factor: float = 10.0
+    grad_clip: float = 5.0
+    focal_gamma: float = 2.0
+    focal_alpha: float | None = 0.75
+    val_fraction: float = 0.1
+    val_batch_size: int = 16
+    seed: int = 0
+    threads: int = 1
+    checkpoint_every: int = 200
+    max_minutes: float | None = None
+    model: HEVCVTConfig = field(default_factory=HEVCVTConfig)
+
+    def __post_init__(self):
+        if isinstance(self.model, dict):
+            self.model = HEVCVTConfig.from_dict(self.model)
+        if self.target not in TARGET_FRAMES:
+            raise ValueError(f"unknown target frame {self.target!r}; allowed: "
+                             f"{list(TARGET_FRAMES)}")
+        for name in ("steps", "batch_size", "val_batch_size", "threads", "checkpoint_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        for name in ("lr", "div_factor", "final_div_factor", "grad_clip"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not isinstance(self.weight_decay, (int, float)) or self.weight_decay < 0:
+            raise ValueError(f"weight_decay must be a number >= 0, got {self.weight_decay!r}")
+        if not isinstance(self.pct_start, (int, float)) or not 0 < self.pct_start < 1:
+            raise ValueError(f"pct_start must be in (0, 1), got {self.pct_start!r}")
+        if self.max_minutes is not None and (not isinstance(self.max_minutes, (int, float))
+                                             or self.max_minutes <= 0):
+            raise ValueError(f"max_minutes must be a positive number or None, got "
+                             f"{self.max_minutes!r}")
+        # the loss checks gamma and alpha; check them now rather than at the first step
+        sigmoid_focal_loss(torch.zeros(1), torch.zeros(1), self.focal_gamma, self.focal_alpha)
+
+    def to_dict(self) -> dict:
+        """The config as plain JSON values (the model's config nested under ``model``).
+
+        Returns:
+            A dict of field name -> value.
+        """
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["model"] = self.model.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "PerceptionTrainConfig":
+        """Rebuild a config from :meth:`to_dict`'s output.
+
+        Args:
+            values: field name -> value.
+
+        Returns:
+            The :class:`PerceptionTrainConfig`.
+
+        Raises:
+            ValueError: for an unknown field or a bad value.
+        """
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"unknown PerceptionTrainConfig fields {unknown}; allowed: "
+                             f"{sorted(names)}")
+        return cls(**values)
+
+
+def collate(items: list[dict]) -> dict:
+    """Stack dataset items into a batch.
+
+    Args:
+        items: :class:`~hevbook.data.dataset.PerceptionDataset` items.
+
+    Returns:
+        ``images`` ``(B, N, 3, H, W)``, ``intrinsics``, ``rotations`` ``(B, N, 3, 3)``,
+        ``camera_valid`` ``(B, N)``, ``target`` ``(B, classes, h, w)``, and ``episode`` and
+        ``step`` as int64 ``(B,)``.
+    """
+    batch = {k: torch.stack([it[k] for it in items])
+             for k in ("images", "intrinsics", "rotations", "camera_valid", "target")}
+    for k in ("episode", "step"):
+        batch[k] = torch.tensor([it[k] for it in items], dtype=torch.int64)
+    return batch
+
+
+def model_probabilities(model: HEVCVT):
+    """A predictor for :func:`evaluate`: the sigmoid of ``model``'s logits.
+
+    Args:
+        model: an :class:`~hevbook.perception.model.HEVCVT` (put in eval mode by :func:`evaluate`).
+
+    Returns:
+        ``predict(batch) -> probabilities``.
+    """
+    def predict(batch):
+        return torch.sigmoid(model(batch["images"], batch["intrinsics"], batch["rotations"],
+                                   batch["camera_valid"]))
+    predict.model = model
+    return predict
+
+
+def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRESHOLDS,
+             progress: bool = False) -> dict:
+    """IoU of a predictor over samples of a dataset (CVT's convention, pooled over them).
+
+    Args:
+        predictor: an :class:`~hevbook.perception.model.HEVCVT`, or any
+            ``predict(batch) -> probabilities`` (a
+            :class:`~hevbook.perception.baselines.MapPrior`,
+            :func:`~hevbook.perception.baselines.empty_probabilities`).
+        dataset: a :class:`~hevbook.data.dataset.PerceptionDataset`.
+        indices: the samples (e.g. the validation side of the split).
+        batch_size: samples per batch.
+        thresholds: IoU thresholds.
+        progress: show a progress bar (on stdout).
+
+    Returns:
+        :meth:`IoUMeter.compute <hevbook.perception.metrics.IoUMeter.compute>`'s dict, plus
+        ``"samples"``.
+
+    Raises:
+        ValueError: for no samples or a bad batch size.
+    """
+    from tqdm import tqdm
+
+    indices = list(indices)
+    if not indices:
+        raise ValueError("evaluate needs at least one sample")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    model = predictor if isinstance(predictor, HEVCVT) else getattr(predictor, "model", None)
+    if isinstance(predictor, HEVCVT):
+        predictor = model_probabilities(predictor)
+    was_training = model.training if model is not None else False
+    if model is not None:
+        model.eval()
+    meter = IoUMeter(dataset.manifest["classes"], thresholds)
+    try:
+        with torch.no_grad():
+            for start in tqdm(range(0, len(indices), batch_size), desc="validate",
+                              disable=not progress, file=sys.stdout, leave=False):
+                batch = collate([dataset[i] for i in indices[start:start + batch_size]])
+                meter.update(predictor(batch), batch["target"])
+    finally:
+        if model is not None:
+            model.train(was_training)
+    out = meter.compute()
+    out["samples"] = len(indices)
+    return out
+
+
+def _save_torch(path: str, obj) -> None:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    write_atomic(path, lambda f: f.write(buffer.getvalue()))
+
+
+def _save_json(path: str, obj) -> None:
+    text = json.dumps(obj, indent=2, allow_nan=True) + "\n"
+    write_atomic(path, lambda f: f.write(text.encode()))
+
+
+def build_model(config: PerceptionTrainConfig, manifest: dict) -> HEVCVT:
+    """The model of a run: ``config.model`` with the dataset's classes, map size and cameras.
+
+    Args:
+        config: the run's config (its ``model`` is updated in place).
+        manifest: the dataset's manifest.
+
+    Returns:
+        A freshly initialised :class:`~hevbook.perception.model.HEVCVT`.
+    """
+    config.model = dataclasses.replace(
+        config.model, classes=len(manifest["classes"]),
+        map_size=tuple(manifest["grid_shapes"][config.target]), n_cameras=manifest["n_cameras"])
+    return HEVCVT(config.model)
+
+
+def load_model(run_dir: str, file: str = MODEL_NAME) -> HEVCVT:
+    """Load a trained model from its run directory (``config.json`` beside its weights).
+
+    Args:
+        run_dir: the directory ``train_perception`` wrote (or a shipped checkpoint's).
+        file: ``model.pt`` (final weights) or ``checkpoint.pt`` (the last checkpoint).
+
+    Returns:
+        The :class:`~hevbook.perception.model.HEVCVT` in eval mode.
+
+    Raises:
+        FileNotFoundError: without ``config.json`` or the weights.
+    """
+    with open(os.path.join(run_dir, CONFIG_NAME)) as f:
+        saved = json.load(f)
+    model = HEVCVT(HEVCVTConfig.from_dict(saved["model"]))
+    state = torch.load(os.path.join(run_dir, file), map_location="cpu", weights_only=True)
+    if file == CHECKPOINT_NAME:
+        state = state["model"]
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v
+                           for k, v in state.items()})
+    return model.eval()
+
+
+def _check_resume(config: PerceptionTrainConfig, saved: dict) -> None:
+    now = config.to_dict()
+    changed = sorted(k for k in set(now) | set(saved)
+                     if k not in RESUMABLE_CHANGES and now.get(k) != saved.get(k))
+    if changed:
+        detail = ", ".join(f"{k}: saved {saved.get(k)!r}, now {now.get(k)!r}" for k in changed)
+        raise ValueError(f"cannot resume the run in {config.out} with a different config "
+                         f"({detail}); only {list(RESUMABLE_CHANGES)} may change")
+
+
+def train_perception(config: PerceptionTrainConfig, resume: bool = False, progress: bool = True,
+                     stop_after: int | None = None, log=print) -> dict:
+    """Train HEV-CVT (see the module docstring), or continue an interrupted run.
+
+    Args:
+        config: the run's hyperparameters.
+        resume: continue the run in ``config.out`` from its last checkpoint (the config must
+            match the saved one, except the fields in :data:`RESUMABLE_CHANGES`).
+        progress: show a tqdm progress bar (on stderr).
+        stop_after: stop (checkpointed) after this many steps of this invocation, as an
+            interruption would; ``None`` to run to ``config.steps``.
+        log: where the config, each validation and the summary line are written.
+
+    Returns:
+        ``{"step", "complete", "history", "metrics" (the last validation), "elapsed_s",
+        "parameters", "out"}``.
+
+    Raises:
+        ValueError: ``out`` already holds a run and ``resume`` is False; ``resume`` with nothing
+            to resume or a changed config; a dataset whose split leaves a side empty.
+    """
+    from tqdm import tqdm
+
+    out = config.out
+    config_path = os.path.join(out, CONFIG_NAME)
+    ckpt_path = os.path.join(out, CHECKPOINT_NAME)
+    if resume:
+        if not os.path.isfile(config_path):
+            raise ValueError(f"nothing to resume in {out}: no {CONFIG_NAME}; run without "
+                             f"--resume to start a new run there")
+    elif os.path.exists(config_path):
+        raise ValueError(f"{out} already holds a run ({CONFIG_NAME} is there); pass --resume "
+                         f"to continue it, or choose another --out")
+    dataset = open_dataset(config.data, target=config.target)
+    train_idx, val_idx = split_by_episode(dataset, config.val_fraction, seed=config.seed)
+    spe = len(train_idx) // config.batch_size
+    if spe < 1:
+        raise ValueError(f"the training split has {len(train_idx)} samples, fewer than one "
+                         f"batch of {config.batch_size}")
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        from ..profiles import seed_everything
+
+        seed_everything(config.seed)
+        model = build_model(config, dataset.manifest)
+        if resume:
+            with open(config_path) as f:
+                _check_resume(config, json.load(f)["train"])
+        os.makedirs(out, exist_ok=True)
+        saved = {"train": config.to_dict(), "model": config.model.to_dict(),
+                 "dataset": {"path": os.path.abspath(config.data), "env": dataset.manifest["env"],
+                             "samples": len(dataset), "train_samples": len(train_idx),
+                             "val_samples": len(val_idx),
+                             "env_options": dataset.manifest["env_options"],
+                             "classes": dataset.manifest["classes"]},
+                 "parameters": model.parameter_count()}
+        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr,
+                                      weight_decay=config.weight_decay)
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(
+            optimizer, max_lr=config.lr, total_steps=config.steps, pct_start=config.pct_start,
+            div_factor=config.div_factor, final_div_factor=config.final_div_factor)
+        step, elapsed, history = 0, 0.0, {"loss": [], "validation": []}
+        if resume and os.path.isfile(ckpt_path):
+            ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+            model.load_state_dict(ckpt["model"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            scheduler.load_state_dict(ckpt["scheduler"])
+            step, elapsed, history = int(ckpt["step"]), float(ckpt["elapsed_s"]), ckpt["history"]
+        if not resume:
+            _save_json(config_path, saved)
+        log(f"train-perception: {saved['dataset']['env']} {config.target} frame, "
+            f"{len(train_idx)} training / {len(val_idx)} validation samples, "
+            f"{saved['parameters']:,} parameters, {config.threads} threads"
+            + (f", resuming at step {step}" if step else ""))
+        log(json.dumps(saved["train"]))
+
+        def checkpoint():
+            _save_torch(ckpt_path, {"model": model.state_dict(),
+                                    "optimizer": optimizer.state_dict(),
+                                    "scheduler": scheduler.state_dict(), "step": step,
+                                    "elapsed_s": elapsed, "history": history})
+            _save_json(os.path.join(out, HISTORY_NAME), history)
+
+        def validate():
+            t0 = time.perf_counter()
+            metrics = evaluate(model, dataset, val_idx, config.val_batch_size)
+            metrics.update(step=step, epoch=step / spe, elapsed_s=elapsed,
+                           seconds=time.perf_counter() - t0)
+            history["validation"].append(metrics)
+            per_class = " ".join(f"{c} {metrics[f'iou@0.4/{c}']:.3f}"
+                                 for c in dataset.manifest["classes"])
+            log(f"step {step} (epoch {step / spe:.2f}): val IoU@0.4 {metrics['iou@0.4']:.3f} "
+                f"({per_class}), IoU@0.5 {metrics['iou@0.5']:.3f}")
+            return metrics
+
+        model.train()
+        sampler = ShardGroupedSampler(dataset, train_idx, seed=config.seed)
+        bar = tqdm(total=config.steps, initial=step, disable=not progress, desc="train",
+                   unit="step", dynamic_ncols=True)
+        ran, start_invocation = 0, time.perf_counter()
+        stopped = False
+        try:
+            while step < config.steps:
+                epoch, position = divmod(step, spe)
+                sampler.set_epoch(epoch)
+                order = list(sampler)
+                for b in range(position, spe):
+                    if step >= config.steps:
+                        break
+                    if (stop_after is not None and ran >= stop_after) or (
+                            config.max_minutes is not None and
+                            time.perf_counter() - start_invocation > 60 * config.max_minutes):
+                        stopped = True
+                        break
+                    t0 = time.perf_counter()
+                    batch = collate([dataset[i] for i in
+                                     order[b * config.batch_size:(b + 1) * config.batch_size]])
+                    logits = model(batch["images"], batch["intrinsics"], batch["rotations"],
+                                   batch["camera_valid"])
+                    loss = sigmoid_focal_loss(logits, batch["target"], config.focal_gamma,
+                                              config.focal_alpha)
+                    if not torch.isfinite(loss):
+                        raise FloatingPointError(f"loss became {loss.item()} at step {step}")
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+                    optimizer.step()
+                    scheduler.step()
+                    step, ran = step + 1, ran + 1
+                    elapsed += time.perf_counter() - t0
+                    loss_value = loss.detach().item()
+                    history["loss"].append([step, loss_value])
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{loss_value:.4f}",
+                                    lr=f"{scheduler.get_last_lr()[0]:.2e}", refresh=False)
+                    if step % config.checkpoint_every == 0:
+                        checkpoint()
+                if stopped:
+                    break
+                if step % spe == 0 or step >= config.steps:
+                    validate()
+                    checkpoint()
+        except KeyboardInterrupt:
+            checkpoint()
+            raise
+        finally:
+            bar.close()
+        checkpoint()
+        complete = step >= config.steps
+        result = {"step": step, "complete": complete, "history": history,
+                  "metrics": history["validation"][-1] if history["validation"] else None,
+                  "elapsed_s": elapsed, "parameters": saved["parameters"], "out": out}
+        if complete:
+            _save_torch(os.path.join(out, MODEL_NAME), model.state_dict())
+            _save_json(os.path.join(out, METRICS_NAME), {
+                "validation": result["metrics"], "steps": step, "train_seconds": elapsed,
+                "threads": config.threads, "parameters": saved["parameters"],
+                "samples_per_s": step * config.batch_size / elapsed if elapsed else None})
+            m = result["metrics"]
+            log(f"train-perception: {step} steps in {elapsed / 60:.1f} min of training, val "
+                f"IoU@0.4 {m['iou@0.4']:.3f}; weights in {os.path.join(out, MODEL_NAME)}")
+        else:
+            log(f"train-perception: stopped at step {step} of {config.steps}; continue with "
+                f"resume (--resume)")
+        return result
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def count_parameters(config: HEVCVTConfig) -> int:
+    """Trainable parameters of a model of this config, without training it.
+
+    Args:
+        config: the sizes.
+
+    Returns:
+        The parameter count.
+    """
+    return HEVCVT(config).parameter_count()
+
+
+__all__ = ["RESUMABLE_CHANGES", "PerceptionTrainConfig", "build_model", "collate",
+           "count_parameters", "evaluate", "load_model", "model_probabilities",
+           "train_perception"]
+
