@@ -7,6 +7,8 @@ chapters:
   - file: book/01_environments
   - file: book/02_grid_sensors
   - file: book/03_cameras
+  - file: book/04_learning_to_cooperate
+  - file: book/05_perception
   - file: book/benchmarks
   # API reference: generated from the package's docstrings (book/api).
   - file: book/api/index
@@ -16,4 +18,6 @@ chapters:
       - file: book/api/sensors
       - file: book/api/render
       - file: book/api/data
+      - file: book/api/marl
+      - file: book/api/perception
       - file: book/api/utilities

@@ -395,13 +395,16 @@ register(Benchmark("perception", _run_perception, "HEV-CVT parameters, training-
 def _run_train(steps, repeats, envs, frames, progress):
     from .marl.benchmark import bench_train
 
+    # a smoke-test size (fewer than 1,000 agent steps) shrinks the rollout too
+    small = {} if steps is None or steps >= 1000 else dict(n_envs=2, horizon=16, minibatch=64)
     return bench_train(agent_steps=steps, env=(envs or ["push_block"])[0],
-                       frame=(frames or ["world"])[0], progress=progress)
+                       frame=(frames or ["world"])[0], progress=progress, **small)
 
 
 register(Benchmark("train", _run_train, "agent steps per second of MA-POCA beside the SB3 PPO "
                    "baseline on the same env, encoder and rollout sizes, 2 threads",
-                   "agent steps per measurement (default: three rollouts)",
+                   "agent steps per measurement (default: three rollouts of 32 env copies x "
+                   "64 decisions; below 1,000 the rollouts shrink to 2 x 16, a smoke test)",
                    requires=("torch", "stable_baselines3")))
 
 

@@ -92,7 +92,9 @@ def _cmd_bench(args) -> int:
 def _cmd_collect(args) -> int:
     from .data import record_dataset
 
-    options = {} if args.max_steps is None else {"max_steps": args.max_steps}
+    options = _parse_settings(args.set)
+    if args.max_steps is not None:
+        options["max_steps"] = args.max_steps
     manifest = record_dataset(args.env, args.episodes, args.out, policy=args.policy,
                               seed=args.seed, resume=args.resume,
                               samples_per_shard=args.samples_per_shard, env_options=options,
@@ -409,6 +411,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frame of the team's controller (the ground truth has all three)")
     p.add_argument("--max-steps", type=int, default=None,
                    help="decisions per episode before truncation (default: the env's)")
+    p.add_argument("--set", action="append", metavar="OPTION=VALUE",
+                   help="any other env option, VALUE as JSON (repeatable), e.g. --set "
+                   "rotate_arena=false")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_collect)
     p = sub.add_parser("train-perception", help="train HEV-CVT on a recorded perception dataset",

@@ -70,7 +70,7 @@ PROFILES: dict[str, Profile] = {
                   perception_episode_steps=80, perception_steps=20, marl_steps=8_192),
     "book": Profile("book", episodes=10, soak_steps=2_000, animation_steps=160,
                     animation_stride=2, bench_steps=2_000, image_size=(120, 56),
-                    perception_episodes=30, perception_episode_steps=80, perception_steps=250,
+                    perception_episodes=20, perception_episode_steps=80, perception_steps=200,
                     marl_steps=500_000),
     "paper": Profile("paper", episodes=100, soak_steps=20_000, animation_steps=400,
                      animation_stride=1, bench_steps=10_000, image_size=(480, 224),

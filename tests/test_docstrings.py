@@ -37,7 +37,20 @@ MODULES = [
     "hevbook.profiles",
     "hevbook.sim.world",
     "hevbook.bench",
+    "hevbook.perception",
+    "hevbook.perception.model",
+    "hevbook.perception.losses",
+    "hevbook.perception.metrics",
+    "hevbook.perception.baselines",
+    "hevbook.perception.train",
+    "hevbook.perception.benchmark",
     "hevbook.marl.stats",
+    "hevbook.marl.networks",
+    "hevbook.marl.ppo_sb3",
+    "hevbook.marl.poca",
+    "hevbook.marl.evaluate",
+    "hevbook.marl.benchmark",
+    "hevbook.marl.plots",
 ]
 #: single callables checked outside the modules above.
 EXTRA = [("hevbook.cli", "main")]

@@ -18,7 +18,7 @@ import hevbook
 from hevbook.marl.evaluate import baseline_policies, evaluate_policy_factory
 from hevbook.marl.poca import POCAConfig, POCAPolicy, build_actor, load_actor, train_poca
 
-STEPS = int(os.environ.get("HEVBOOK_LEARNING_TEST_STEPS", "600000"))
+STEPS = int(os.environ.get("HEVBOOK_LEARNING_TEST_STEPS", "800000"))
 EPISODES = 30
 EVAL_SEED = 1_000_000
 
