@@ -1208,7 +1208,7 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
         diff = {f.name: (getattr(saved, f.name), getattr(config, f.name))
                 for f in dataclasses.fields(config)
                 if f.name != "threads" and getattr(saved, f.name) != getattr(config, f.name)}
-        if diff:  # the thread count may change between sessions; nothing else may
+        if diff:  # the thread count may change between runs of a resume; nothing else may
             raise ValueError(f"--resume with a config that differs from the run in {out!r}: "
                              f"{diff} (saved, given)")
     elif resume is False and set(os.listdir(out)) - {COMMANDS}:

@@ -381,9 +381,9 @@ def _is_num(x) -> bool:
 class SB3PPOConfig:
     """Every hyperparameter of the SB3 PPO baseline; saved as JSON beside each checkpoint.
 
-    The defaults are sized for the book's Push Block preset on 2 CPU cores (issue 4: with lr
-    2.5e-4, 32 env copies, rollout 64, 3 epochs, minibatch 1,024 and entropy 0.03 a 2-agent
-    team learned in 2.5 to 5 minutes; lr 5e-4 with entropy 0.01 collapsed the policy's entropy).
+    The defaults are sized for the book's Push Block preset on 2 CPU cores (on a 10 x 10, 2-agent
+    probe, lr 2.5e-4, 32 env copies, rollout 64, 3 epochs, minibatch 1,024 and entropy 0.03
+    learned in 2.5 to 5 minutes; lr 5e-4 with entropy 0.01 collapsed the policy's entropy).
 
     Attributes:
         env: the env's name (``hevbook.make_env``).
