@@ -123,3 +123,7 @@ sphinx:
       - [py:.*, "pymunk(\\..*)?"]
       # pettingzoo.utils.env.ParallelEnv (base class of every env)
       - [py:.*, "pettingzoo(\\..*)?"]
+      # stable_baselines3's VecEnv and BaseFeaturesExtractor (bases of the SB3 adapter)
+      - [py:.*, "stable_baselines3(\\..*)?"]
+      # pathlib.Path in type hints
+      - [py:.*, "pathlib(\\..*)?"]

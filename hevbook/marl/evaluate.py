@@ -7,7 +7,8 @@ except by a one-in-four-billion chance). Per policy we report the success rate, 
 length with timeouts counted at the limit, the paper-style mean +- sd over successful episodes
 (also in the paper's unit, physics steps / 10), the return, and for Push Block the blocks
 delivered. Across training seeds, :func:`summarize_runs` gives the interquartile mean with a 95 %
-stratified-bootstrap interval, and :func:`probability_of_improvement` compares two groups.
+stratified-bootstrap interval, and :func:`improvement` (the probability of improvement of
+:mod:`hevbook.marl.stats`) compares two groups.
 
 The baselines (:func:`baseline_policies`): uniformly random actions; the constant policy (every
 agent pushes towards the goal, always), where the env has one; the scripted heuristic.

@@ -582,7 +582,7 @@ class VectorTeams:
     Observations come as ``(n, agents, C, H, W)`` with zeros for agents not present and an
     ``alive`` mask; a copy whose episode ends is reset at once (seeded by
     ``(seed, copy, episode)``), and the finished episode's return, length, success and blocks
-    or events are kept in :attr:`finished`.
+    or events are kept in ``finished``.
 
     Args:
         make_env: a function making one env.
@@ -1068,7 +1068,7 @@ def _write_bytes_atomic(path: str, data: bytes) -> None:
 
 
 def save_checkpoint(path: str, state: dict) -> None:
-    """Write a checkpoint (a dict of ``state_dict``s, tensors and plain numbers) atomically.
+    """Write a checkpoint (a dict of ``state_dict`` objects, tensors and numbers) atomically.
 
     Args:
         path: the file.
@@ -1168,9 +1168,10 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
     """Train MA-POCA until ``total_agent_steps`` agent steps, checkpointing into ``out``.
 
     ``out`` holds ``config.json``, ``checkpoint.pt`` (actor, critic and optimiser
-    ``state_dict``s, counters and random states, written atomically every ``checkpoint_every``
-    updates, at the end and when interrupted), ``policy.pt`` (the actor alone) and ``log.csv``
-    (one row per update; TensorBoard scalars too when ``tensorboard`` is installed). With
+    ``state_dict`` objects, counters and random states, written atomically every
+    ``checkpoint_every`` updates, at the end and when interrupted), ``policy.pt`` (the actor
+    alone) and ``log.csv`` (one row per update; TensorBoard scalars too when ``tensorboard``
+    is installed). With
     ``resume`` the run continues from the checkpoint: the networks, optimiser, counters,
     curriculum stage and random streams are restored; the env copies start new episodes (the
     episodes in flight are not saved).
