@@ -51,6 +51,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ..data.format import write_atomic
 from .networks import DEFAULT_CONV, GridEncoder, action_branches, init_layer, mlp
 
 
@@ -859,7 +860,7 @@ def collect_rollout(actor: Actor, critic: POCACritic, teams: VectorTeams, horizo
 # ------------------------------------------------------------------------------------------------
 # Collecting in a second process, while the learner updates
 # ------------------------------------------------------------------------------------------------
-def _collector_main(config: POCAConfig, buffers: list, pipe, obs_shape, n_agents) -> None:
+def _collector_main(config: POCAConfig, buffers: list, pipe) -> None:
     """The collector process: env copies and a copy of the actor, playing on request."""
     torch.set_num_threads(1)
     env = make_stage_env(config, config.stages()[0])
@@ -905,7 +906,7 @@ class AsyncCollector:
         self.buffers = [torch.zeros(shape).share_memory_() for _ in range(2)]
         self.pipe, child = ctx.Pipe()
         self.process = ctx.Process(target=_collector_main,
-                                   args=(config, self.buffers, child, obs_shape, n_agents),
+                                   args=(config, self.buffers, child),
                                    daemon=True)
         self.process.start()
         self.next_index = 0
@@ -1061,12 +1062,6 @@ LOG_FIELDS = ("update", "agent_steps", "env_steps", "episodes", "stage", "preset
               "agent_steps_per_s", "wall_s")
 
 
-def _write_bytes_atomic(path: str, data: bytes) -> None:
-    from ..data.format import write_atomic
-
-    write_atomic(path, lambda f: f.write(data))
-
-
 def save_checkpoint(path: str, state: dict) -> None:
     """Write a checkpoint (a dict of ``state_dict`` objects, tensors and numbers) atomically.
 
@@ -1074,9 +1069,7 @@ def save_checkpoint(path: str, state: dict) -> None:
         path: the file.
         state: what :func:`train_poca` keeps: ``actor``, ``critic``, ``optimizer``, counters.
     """
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    _write_bytes_atomic(path, buffer.getvalue())
+    write_atomic(path, lambda f: torch.save(state, f))
 
 
 def load_run(run_dir: str) -> tuple[POCAConfig, dict]:
@@ -1159,7 +1152,7 @@ def _write_log(path: str, rows: list[dict]) -> None:
     writer = csv.DictWriter(text, LOG_FIELDS)
     writer.writeheader()
     writer.writerows(rows)
-    _write_bytes_atomic(path, text.getvalue().encode())
+    write_atomic(path, lambda f: f.write(text.getvalue().encode()))
 
 
 def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: bool = False,
@@ -1215,7 +1208,7 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
     elif resume is False and set(os.listdir(out)) - {COMMANDS}:
         raise ValueError(f"run directory {out!r} is not empty; allowed: a new or empty "
                          f"directory, or resume=True to continue the run in it")
-    _write_bytes_atomic(os.path.join(out, CONFIG), config.to_json().encode())
+    write_atomic(os.path.join(out, CONFIG), lambda f: f.write(config.to_json().encode()))
 
     torch.manual_seed(config.seed)
     stages = config.stages()

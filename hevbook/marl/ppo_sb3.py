@@ -61,10 +61,9 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,6 +76,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv
 
+from ..data.format import write_atomic
 from ..envs import ENVS, make_env
 from ..sensors.grid import FRAMES
 from .networks import DEFAULT_CONV, GridEncoder
@@ -381,9 +381,9 @@ def _is_num(x) -> bool:
 class SB3PPOConfig:
     """Every hyperparameter of the SB3 PPO baseline; saved as JSON beside each checkpoint.
 
-    The defaults are sized for the book's Push Block preset on 2 CPU cores (on a 10 x 10, 2-agent
-    probe, lr 2.5e-4, 32 env copies, rollout 64, 3 epochs, minibatch 1,024 and entropy 0.03
-    learned in 2.5 to 5 minutes; lr 5e-4 with entropy 0.01 collapsed the policy's entropy).
+    The defaults are the book's recipe for its Push Block preset on 2 CPU cores: lr 2.5e-4, 32
+    env copies, rollout 64, 3 epochs, minibatch 1,024 and entropy 0.03, the settings of the
+    MA-POCA team of chapter 4.
 
     Attributes:
         env: the env's name (``hevbook.make_env``).
@@ -545,20 +545,6 @@ def _make_model(config: SB3PPOConfig, venv: AgentVecEnv):
 
 
 # -- checkpoints -----------------------------------------------------------------------------
-def _atomic_write(path: Path, write: Callable[[str], None]) -> None:
-    """Write through a temporary file in the same directory, then rename over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def checkpoint_paths(run_dir) -> list[Path]:
     """The checkpoints of a run directory, oldest first.
 
@@ -593,7 +579,8 @@ def _save_checkpoint(run_dir: Path, model, venv: AgentVecEnv, keep: int) -> Path
              "episodes": int(venv.episodes),
              "episode_counters": [int(x) for x in venv.episode_counters]}
     path = run_dir / CHECKPOINT_DIR / f"step_{steps:012d}.pt"
-    _atomic_write(path, lambda tmp: torch.save(state, tmp))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(str(path), lambda f: torch.save(state, f))
     for old in checkpoint_paths(run_dir)[:-keep]:
         old.unlink()
     return path
@@ -678,7 +665,7 @@ def train_sb3_ppo(config: SB3PPOConfig, total_steps: int, out_dir, resume: bool 
     per rollout, the team episodes finished since the previous row) and
     ``checkpoints/step_<agent_steps>.pt``: ``{"policy": state_dict of model.policy,
     "optimizer", "agent_steps", "n_updates", "episodes", "episode_counters"}``, written
-    atomically (a temporary file, then ``os.replace``) and loadable with ``weights_only=True``.
+    atomically (a temporary file, then a rename) and loadable with ``weights_only=True``.
 
     ``resume`` restores from the latest checkpoint the policy's weights, Adam's state, the
     agent-step and update counters and the episode counters of the env copies (so the episode
@@ -747,8 +734,9 @@ def train_sb3_ppo(config: SB3PPOConfig, total_steps: int, out_dir, resume: bool 
         torch.manual_seed(int(np.random.SeedSequence(
             config.seed, spawn_key=(int(state["agent_steps"]),)).generate_state(1)[0]))
         say(f"resuming {run_dir} at {model.num_timesteps:,} agent-steps from {latest[0].name}")
-    _atomic_write(config_path, lambda tmp: Path(tmp).write_text(
-        json.dumps(config.to_dict(), indent=2) + "\n"))
+    config_path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(str(config_path), lambda f: f.write(
+        (json.dumps(config.to_dict(), indent=2) + "\n").encode()))
     _trim_log(log_path, model.num_timesteps if state is not None else None)
     start_steps = int(model.num_timesteps)
     remaining = max(total_steps - start_steps, 0)
@@ -782,12 +770,11 @@ def _trim_log(path: Path, up_to: int | None) -> None:
         with open(path, newline="") as f:
             rows = [r for r in csv.DictReader(f) if int(r["agent_steps"]) <= up_to]
 
-    def write(tmp):
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, LOG_COLUMNS)
-            w.writeheader()
-            w.writerows(rows)
-    _atomic_write(path, write)
+    text = io.StringIO(newline="")
+    w = csv.DictWriter(text, LOG_COLUMNS)
+    w.writeheader()
+    w.writerows(rows)
+    write_atomic(str(path), lambda f: f.write(text.getvalue().encode()))
 
 
 # -- playing ---------------------------------------------------------------------------------

@@ -25,7 +25,6 @@ weights as one that ran straight through.
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import os
 import sys
@@ -240,9 +239,7 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
 
 
 def _save_torch(path: str, obj) -> None:
-    buffer = io.BytesIO()
-    torch.save(obj, buffer)
-    write_atomic(path, lambda f: f.write(buffer.getvalue()))
+    write_atomic(path, lambda f: torch.save(obj, f))
 
 
 def _save_json(path: str, obj) -> None:
