@@ -20,4 +20,5 @@ chapters:
       - file: book/api/data
       - file: book/api/marl
       - file: book/api/perception
+      - file: book/api/experiments
       - file: book/api/utilities

@@ -271,6 +271,55 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
+def _cmd_experiment(args) -> int:
+    import signal
+
+    from . import experiments
+    from .experiments.tables import write_summary
+    from .profiles import get_profile
+
+    profile = get_profile(args.profile).name
+    work = args.work or experiments.default_work_dir(profile)
+    results = args.results or experiments.default_results_dir(profile)
+    if args.threads < 1:
+        raise ValueError(f"--threads must be a positive integer, got {args.threads}")
+    if sum(map(bool, (args.list, args.run, args.summary, args.cost))) > 1:
+        raise ValueError("--list, --run, --summary and --cost go one at a time")
+    if args.cost:
+        cost = experiments.grid_cost(profile)
+        print(f"experiment {profile} grids: {cost['runs']['perception']} perception runs, "
+              f"{cost['runs']['marl']} MARL runs; about " + ", ".join(
+                  f"{k} {v:.1f}" for k, v in cost["cpu_hours"].items())
+              + f" CPU-hours ({cost['total_cpu_hours']:.1f} in all, one thread a run)")
+        return 0
+    if args.list:
+        for run in experiments.grid(args.kind, profile, args.only):
+            done = experiments.read_result(results, run) is not None
+            print(" ".join(experiments.run_command(run, args.work, args.results, args.threads))
+                  + ("  # done" if done else ""))
+        return 0
+    if args.run:
+        signal.signal(signal.SIGTERM, _raise_interrupt)  # a killed run checkpoints
+        result = experiments.execute(args.kind, profile, args.run, work, results,
+                                     threads=args.threads, progress=not args.no_progress,
+                                     command="hevbook " + " ".join(args.argv))
+        print(f"experiment {args.kind}: {args.run} finished; result in "
+              f"{experiments.runner.result_path(results, experiments.find_run(args.kind, profile, args.run))}")
+        return 0 if result else 1
+    if not args.summary:
+        out = experiments.run_grid(args.kind, profile, jobs=args.jobs, only=args.only,
+                                   work_dir=work, results_dir=results, threads=args.threads,
+                                   progress=not args.no_progress)
+        print(f"experiment {args.kind}: {len(out['finished'])} runs finished, "
+              f"{len(out['skipped'])} were done already, {len(out['failed'])} failed"
+              + "".join(f"\n  {k}: see {v}" for k, v in out["failed"].items()))
+        if out["failed"]:
+            return 1
+    table = write_summary(results, args.kind)
+    print(table["markdown"], end="")
+    return 0
+
+
 def _bench_train(args) -> int:
     from . import bench
     from .marl.benchmark import bench_train
@@ -503,6 +552,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-baselines", action="store_true", help="skip the baselines")
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("experiment", help="the grids of runs behind the paper's two tables: "
+                       "run them, list them, summarise them",
+                       description="The (env x frame x seed) grid of one kind of experiment, "
+                       "resumable: with no option, run every unfinished run (--jobs at a time) "
+                       "and summarise; --list prints one command per run for another "
+                       "scheduler; --run runs one; --summary only summarises the results there.")
+    p.add_argument("kind", choices=["perception", "marl"], help="which grid")
+    p.add_argument("--profile", default=None,
+                   help="ci, book or paper (default: $HEVBOOK_PROFILE, else book)")
+    p.add_argument("--list", action="store_true", help="print one command per run and stop")
+    p.add_argument("--run", default=None, metavar="ID", help="run one run of the grid, by id")
+    p.add_argument("--only", default=None, metavar="GLOB",
+                   help="only runs whose id matches, e.g. 'marl/push_block/*'")
+    p.add_argument("--jobs", type=int, default=1, help="runs at once (default 1)")
+    p.add_argument("--summary", action="store_true",
+                   help="only summarise the finished runs into the table")
+    p.add_argument("--cost", action="store_true", help="estimate the grid's CPU-hours and stop")
+    p.add_argument("--work", default=None,
+                   help="checkpoints and datasets (default runs/experiments/PROFILE)")
+    p.add_argument("--results", default=None,
+                   help="results of finished runs (default results/experiments/PROFILE)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per run (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_experiment)
     return parser
 
 
@@ -530,7 +604,8 @@ def main(argv=None) -> int:
         return 2
     except KeyboardInterrupt:
         hint = (" (run it again with --resume to continue)"
-                if args.verb in ("collect", "train-perception", "train") else "")
+                if args.verb in ("collect", "train-perception", "train") else
+                " (run it again to continue)" if args.verb == "experiment" else "")
         print(f"hevbook {args.verb}: interrupted{hint}", file=sys.stderr)
         return 130
 

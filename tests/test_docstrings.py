@@ -51,6 +51,10 @@ MODULES = [
     "hevbook.marl.evaluate",
     "hevbook.marl.benchmark",
     "hevbook.marl.plots",
+    "hevbook.experiments",
+    "hevbook.experiments.grid",
+    "hevbook.experiments.runner",
+    "hevbook.experiments.tables",
 ]
 #: single callables checked outside the modules above.
 EXTRA = [("hevbook.cli", "main")]

@@ -146,6 +146,9 @@ def test_there_is_no_arena_rotation_option():
     ({"randomize_colors": "yes"}, r"randomize_colors='yes' .*allowed: True or False"),
     ({"max_steps": 0}, r"max_steps=0 .*allowed: an integer in \[1, 100000\]"),
     ({"min_pucks": 5, "max_pucks": 3}, r"min_pucks=5 is larger than max_pucks=3"),
+    ({"randomize_colors": True, "color_hues": (300, 400)}, r"color_hues=\(300, 400\) .*allowed: "
+     r"None or a pair \(lo, hi\) of hues in degrees with 0 <= lo < hi <= 360"),
+    ({"color_hues": (0, 300)}, r"color_hues=\(0, 300\) needs randomize_colors=True"),
 ])
 def test_bad_options_are_refused_naming_the_value(options, shown):
     with pytest.raises(ValueError, match=shown):
@@ -198,6 +201,33 @@ def test_piece_colours_change_every_step_only_when_randomised_and_are_reproducib
     env_a.reset()
     fixed.reset()
     assert np.array_equal(env_a.targets, fixed.targets)
+
+
+def _hues(colors):
+    import colorsys
+
+    rgb = np.asarray(colors, dtype=np.float64).reshape(-1, 3) / 255.0
+    return np.array([360.0 * colorsys.rgb_to_hsv(*c)[0] for c in rgb])
+
+
+def test_hue_bands_split_the_random_colours_and_leave_the_layouts_alone():
+    def colours(hues, seed=3):
+        env = hevbook.make_env("planar_construction", randomize_colors=True, color_hues=hues)
+        env.reset(seed=seed)
+        return env, _colours(env, 30)
+
+    env_train, train = colours((0, 300))
+    env_held, held = colours((300, 360))
+    # one degree of slack: the colours are rounded to 8 bits a channel (and 359.9 is 0)
+    held_hues = _hues(held)
+    assert (_hues(train) < 301).all() and ((held_hues > 299) | (held_hues < 1)).all()
+    assert _hues(train).max() - _hues(train).min() > 200  # the band is covered, not one hue
+    assert np.array_equal(colours((300, 360))[1], held)  # seeded
+    sv = np.asarray(held, dtype=np.float64) / 255.0
+    assert (sv.max(axis=-1) >= pc.COLOR_MIN_SV - 0.01).all()  # value: never near-black
+    assert np.array_equal(env_train.targets, env_held.targets)
+    assert np.array_equal(pc.hsv_to_rgb(np.array([0.0, 120.0, 240.0]), np.ones(3), np.ones(3)),
+                          [[255, 0, 0], [0, 255, 0], [0, 0, 255]])
 
 
 def test_pieces_tile_the_stadium():

@@ -61,6 +61,11 @@ a floor piece: one convex polygon reaching the walls' inner faces) and its heigh
 ``randomize_colors`` every reset and every step draws six new colours (the paper's domain
 randomisation for the camera data), from a generator seeded by the episode's seed; otherwise the
 colours are the fixed :data:`PIECE_COLORS`. The option does not change the layouts drawn.
+``color_hues`` restricts the random colours to a band of hues: ``(lo, hi)`` in degrees draws
+each colour's hue uniformly from ``[lo, hi)`` and its saturation and value from ``[0.25, 1]``
+(HSV), so that a perception dataset can be validated on colours it never saw in training (train
+on ``(0, 300)``, validate on ``(300, 360)``: the magentas and pinks). ``None`` (the default) draws
+each RGB channel uniformly from 0 to 255.
 
 **Privileged state** for heuristics and cameras: ``env.targets`` ``(n_targets, 2)``,
 ``env.puck_positions()``, ``env.placed`` (one flag per puck), ``env.nearest_targets()``.
@@ -78,6 +83,7 @@ difference between compared agents, but :meth:`PlanarConstructionEnv.agent_vecto
 ``distance_threshold``  4.0      placement distance, 1 to 32 (the authors' last curriculum stage)
 ``max_steps``           1000     decisions before truncation
 ``randomize_colors``    False    new wall and floor colours at every step
+``color_hues``          None     ``(lo, hi)``: random colours only of hues in ``[lo, hi)`` degrees
 ======================  =======  =============================================================
 
 Presets: ``small`` and the curriculum stages ``stage0`` .. ``stage3`` (see :data:`PRESETS` and
@@ -242,6 +248,38 @@ def _stadium_layout():
 
 _WALLS, _PIECES = _stadium_layout()
 
+#: saturation and value of the colours drawn with ``color_hues`` lie in [COLOR_MIN_SV, 1]: grey
+#: and near-black colours have no hue to hold out.
+COLOR_MIN_SV = 0.25
+
+
+def _hue_band(x):
+    if x is None:
+        return None
+    if (not isinstance(x, (tuple, list)) or len(x) != 2
+            or any(isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))
+                   for v in x)
+            or not 0.0 <= float(x[0]) < float(x[1]) <= 360.0):
+        return "None or a pair (lo, hi) of hues in degrees with 0 <= lo < hi <= 360"
+    return None
+
+
+def hsv_to_rgb(h, s, v) -> np.ndarray:
+    """RGB ``uint8`` colours of hues ``h`` (degrees), saturations ``s`` and values ``v`` (0..1).
+
+    Args:
+        h: array of hues in ``[0, 360)``.
+        s: array of saturations in ``[0, 1]``, the shape of ``h``.
+        v: array of values in ``[0, 1]``, the shape of ``h``.
+
+    Returns:
+        ``uint8`` array of shape ``h.shape + (3,)``.
+    """
+    h, s, v = (np.asarray(a, dtype=np.float64) for a in (h, s, v))
+    k = np.stack([(5.0 + h / 60.0) % 6.0, (3.0 + h / 60.0) % 6.0, (1.0 + h / 60.0) % 6.0], -1)
+    rgb = v[..., None] - (v * s)[..., None] * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+    return np.round(255.0 * rgb).astype(np.uint8)
+
 
 OPTIONS = {
     "n_agents": Option(6, int_in(1, 8), "number of agents"),
@@ -252,6 +290,8 @@ OPTIONS = {
     "max_steps": Option(1000, int_in(1, 100_000), "decisions before truncation"),
     "randomize_colors": Option(False, is_bool,
                                "draw new colours for the six wall and floor pieces every step"),
+    "color_hues": Option(None, _hue_band,
+                         "None, or (lo, hi): random colours only of hues in [lo, hi) degrees"),
     # one forward camera per agent (REFERENCE.md section 7)
     **camera_options((0.0,)),
 }
@@ -294,6 +334,10 @@ class PlanarConstructionEnv(ArenaEnv):
         if o["min_pucks"] > o["max_pucks"]:
             raise ValueError(f"option min_pucks={o['min_pucks']!r} is larger than "
                              f"max_pucks={o['max_pucks']!r}; allowed: min_pucks <= max_pucks")
+        if o["color_hues"] is not None and not o["randomize_colors"]:
+            raise ValueError(f"color_hues={o['color_hues']!r} needs randomize_colors=True "
+                             f"(the fixed colours have no hue band); allowed: color_hues=None, "
+                             f"or randomize_colors=True with it")
 
     def inside_arena(self, points) -> np.ndarray:
         """Whether world points ``(..., 2)`` lie inside the stadium (its wall polygon bulges
@@ -398,7 +442,13 @@ class PlanarConstructionEnv(ArenaEnv):
         return None
 
     def _draw_colors(self):
-        if self.options["randomize_colors"]:
+        hues = self.options["color_hues"]
+        if self.options["randomize_colors"] and hues is not None:
+            n = len(PIECES)
+            self.piece_colors = hsv_to_rgb(self._color_rng.uniform(hues[0], hues[1], n),
+                                           self._color_rng.uniform(COLOR_MIN_SV, 1.0, n),
+                                           self._color_rng.uniform(COLOR_MIN_SV, 1.0, n))
+        elif self.options["randomize_colors"]:
             self.piece_colors = self._color_rng.integers(0, 256, size=(len(PIECES), 3),
                                                          dtype=np.uint8)
         else:

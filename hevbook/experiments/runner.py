@@ -1,0 +1,439 @@
+"""Running a grid: one run at a time in this process, or many as child processes.
+
+:func:`execute` runs one run of a grid to the end and writes its result; it is idempotent and
+resumable: a finished run returns its stored result, an interrupted one continues from its last
+checkpoint (the dataset recording, the training and the evaluation each pick up where they
+stopped). :func:`run_grid` starts ``hevbook experiment KIND --run ID`` child processes, ``jobs``
+at a time, one torch thread each, and sends an interruption on to them, so they checkpoint.
+
+Where things go (both directories can be chosen):
+
+* the work directory (default ``runs/experiments/PROFILE``): datasets under ``data/``, training
+  runs (checkpoints, logs) under the run's id, a log file per run under ``logs/``;
+* the results directory (default ``results/experiments/PROFILE``): one JSON file per finished
+  run, ``ID.json``, holding the run's config, the commit and command that made it, its metrics,
+  its baselines and its compute, small enough to commit.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+
+from .grid import MarlRun, PerceptionRun, find_run, grid
+
+#: a result file's schema version (bump when its fields change meaning).
+RESULT_VERSION = 1
+
+
+def default_work_dir(profile: str) -> str:
+    """``runs/experiments/PROFILE``: checkpoints, datasets and logs of a grid.
+
+    Args:
+        profile: the grid's profile.
+    """
+    return os.path.join("runs", "experiments", profile)
+
+
+def default_results_dir(profile: str) -> str:
+    """``results/experiments/PROFILE``: the result files of a grid's finished runs.
+
+    Args:
+        profile: the grid's profile.
+    """
+    return os.path.join("results", "experiments", profile)
+
+
+def result_path(results_dir: str, run) -> str:
+    """Where a run's result file goes: ``RESULTS_DIR/ID.json``.
+
+    Args:
+        results_dir: the results directory.
+        run: a :class:`~hevbook.experiments.grid.PerceptionRun` or
+            :class:`~hevbook.experiments.grid.MarlRun`.
+    """
+    return os.path.join(results_dir, run.id + ".json")
+
+
+def read_result(results_dir: str, run) -> dict | None:
+    """The stored result of a run, or ``None`` when it has not finished (or was made by a run
+    of another config: a changed grid runs again).
+
+    Args:
+        results_dir: the results directory.
+        run: the run.
+    """
+    path = result_path(results_dir, run)
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        result = json.load(f)
+    return result if result.get("run") == _plain(run.to_dict()) else None
+
+
+def _plain(value):
+    """``value`` as standard JSON gives it back: tuples as lists, NaN and infinities (no
+    successful episode, say) as ``None``."""
+    import math
+
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if hasattr(value, "item"):  # numpy scalars
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _write_json(path: str, obj: dict) -> None:
+    from ..data.format import write_atomic
+
+    text = json.dumps(_plain(obj), indent=1, allow_nan=False) + "\n"
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    write_atomic(path, lambda f: f.write(text.encode()))
+
+
+@contextlib.contextmanager
+def _file_lock(path: str):
+    """An exclusive lock on ``path`` (made if missing): runs that share a dataset wait for the
+    one recording it, on this machine or on a shared file system."""
+    import fcntl
+
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def ensure_dataset(spec, work_dir: str, progress: bool = False) -> str:
+    """Record a grid's dataset unless it is complete already (resuming a partial recording).
+
+    Args:
+        spec: the :class:`~hevbook.experiments.grid.DatasetSpec`.
+        work_dir: the work directory (the dataset goes to its ``data/``).
+        progress: show the recorder's progress bar.
+
+    Returns:
+        The dataset directory.
+    """
+    from ..data import record_dataset
+    from ..data.format import MANIFEST_NAME, read_manifest
+
+    path = os.path.join(work_dir, "data", spec.name)
+    with _file_lock(path + ".lock"):
+        manifest = os.path.join(path, MANIFEST_NAME)
+        if os.path.isfile(manifest) and read_manifest(path).get("complete"):
+            return path
+        record_dataset(spec.env, spec.episodes, path, policy="heuristic", seed=spec.seed,
+                       resume=True, image_size=tuple(spec.image_size),
+                       env_options=spec.record_options(), progress=progress)
+    return path
+
+
+def _header(run, command: str | None) -> dict:
+    from ..bench import source_commit
+
+    return {"version": RESULT_VERSION, "id": run.id, "kind": run.kind, "profile": run.profile,
+            "run": _plain(run.to_dict()), "commit": source_commit(), "command": command,
+            "host": {"machine": platform.machine(), "cpus": os.cpu_count(),
+                     "python": platform.python_version()},
+            "finished": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+
+
+def _iou_row(metrics: dict, classes) -> dict:
+    keys = ["iou@0.4", "iou@0.5"] + [f"iou@0.4/{c}" for c in classes]
+    return {k: float(metrics[k]) for k in keys}
+
+
+def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, threads: int = 1,
+                       progress: bool = False, command: str | None = None) -> dict:
+    """Record (if needed), train, evaluate and store one perception run.
+
+    The model is compared on the same validation episodes with the two trivial baselines of
+    :mod:`hevbook.perception.baselines`: all empty, and the map prior fitted on the run's own
+    training split in the same frame. A run with a held-out dataset is evaluated on all of it
+    too (model and prior).
+
+    Args:
+        run: the :class:`~hevbook.experiments.grid.PerceptionRun`.
+        work_dir: the work directory.
+        results_dir: the results directory.
+        threads: torch threads.
+        progress: show progress bars.
+        command: the command line to record in the result.
+
+    Returns:
+        The stored result.
+    """
+    import torch
+
+    from ..data import open_dataset, split_by_episode
+    from ..perception import (HEVCVTConfig, MapPrior, PerceptionTrainConfig, empty_probabilities,
+                              load_model, train_perception)
+    from ..perception.train import METRICS_NAME, evaluate
+
+    done = read_result(results_dir, run)
+    if done is not None:
+        return done
+    data = ensure_dataset(run.dataset, work_dir, progress=progress)
+    heldout = ensure_dataset(run.heldout, work_dir, progress=progress) if run.heldout else None
+    out = os.path.join(work_dir, run.id)
+    config = PerceptionTrainConfig(
+        data=data, target=run.target, out=out, steps=run.steps, batch_size=run.batch_size,
+        seed=run.seed, threads=threads, checkpoint_every=100,
+        model=HEVCVTConfig(backbone=run.backbone))
+    if not os.path.isfile(os.path.join(out, METRICS_NAME)):
+        resume = os.path.isfile(os.path.join(out, "config.json"))
+        result = train_perception(config, resume=resume, progress=progress)
+        if not result["complete"]:
+            raise RuntimeError(f"{run.id}: training stopped at step {result['step']}")
+    with open(os.path.join(out, METRICS_NAME)) as f:
+        trained = json.load(f)
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        ds = open_dataset(data, target=run.target)
+        classes = ds.manifest["classes"]
+        train_idx, val_idx = split_by_episode(ds, config.val_fraction, seed=run.seed)
+        model = load_model(out)
+        prior = MapPrior.fit(ds, train_idx)
+        t0 = time.perf_counter()
+        validation = {"model": _iou_row(evaluate(model, ds, val_idx), classes),
+                      "prior": _iou_row(evaluate(prior, ds, val_idx), classes),
+                      "empty": _iou_row(evaluate(empty_probabilities, ds, val_idx), classes),
+                      "samples": len(val_idx),
+                      "episodes": len(set(ds.episode_of_sample[val_idx].tolist()))}
+        held = None
+        if heldout is not None:
+            hs = open_dataset(heldout, target=run.target)
+            every = list(range(len(hs)))
+            held = {"dataset": run.heldout.name, "samples": len(every),
+                    "model": _iou_row(evaluate(model, hs, every), classes),
+                    "prior": _iou_row(evaluate(prior, hs, every), classes)}
+        eval_seconds = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(threads_before)
+    result = dict(_header(run, command), classes=classes, validation=validation, heldout=held,
+                  train={"steps": trained["steps"], "seconds": trained["train_seconds"],
+                         "threads": trained["threads"], "parameters": trained["parameters"],
+                         "train_samples": len(train_idx)},
+                  eval_seconds=eval_seconds)
+    _write_json(result_path(results_dir, run), result)
+    return _plain(result)
+
+
+def _curve(log: dict, points: int = 100) -> dict:
+    """A learning curve thinned to about ``points`` rows, for the results file."""
+    import numpy as np
+
+    keys = [k for k in ("agent_steps", "success", "length", "return", "delivered") if k in log]
+    n = len(log["agent_steps"]) if "agent_steps" in log else 0
+    if n == 0:
+        return {k: [] for k in keys}
+    idx = np.unique(np.linspace(0, n - 1, min(points, n)).round().astype(int))
+    return {k: [None if not np.isfinite(v) else round(float(v), 4) for v in log[k][idx]]
+            for k in keys}
+
+
+def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1,
+                 progress: bool = False, command: str | None = None) -> dict:
+    """Train (resuming), evaluate and store one MARL run: MA-POCA on the run's preset, then
+    ``eval_episodes`` episodes from the evaluation seed, sampling actions.
+
+    Args:
+        run: the :class:`~hevbook.experiments.grid.MarlRun`.
+        work_dir: the work directory.
+        results_dir: the results directory.
+        threads: torch threads.
+        progress: show a progress bar.
+        command: the command line to record in the result.
+
+    Returns:
+        The stored result.
+    """
+    import hevbook
+
+    from ..marl.evaluate import EVAL_SEED, evaluate_policy_factory, load_team
+    from ..marl.plots import read_log
+    from ..marl.poca import CHECKPOINT, POCAConfig, train_poca
+
+    done = read_result(results_dir, run)
+    if done is not None:
+        return done
+    out = os.path.join(work_dir, run.id)
+    config = POCAConfig(env=run.env, frame=run.frame, preset=run.preset,
+                        env_options=run.env_options(), seed=run.seed, threads=threads)
+    resume = os.path.isfile(os.path.join(out, CHECKPOINT))
+    if resume or not os.path.isdir(out):
+        pass
+    elif os.listdir(out):  # a run that stopped before its first checkpoint: start it again
+        import shutil
+
+        shutil.rmtree(out)
+    row = train_poca(config, run.steps, out, resume=resume, progress=progress,
+                     checkpoint_every=10)
+    if row.get("agent_steps", 0) < run.steps:
+        raise RuntimeError(f"{run.id}: training stopped at {row.get('agent_steps')} agent steps")
+    make, spec = load_team(out)
+    env = hevbook.make_env(run.env, frame=run.frame, preset=run.preset, **run.env_options())
+    t0 = time.perf_counter()
+    evaluation = evaluate_policy_factory(env, make, run.eval_episodes, EVAL_SEED)
+    eval_seconds = time.perf_counter() - t0
+    log = read_log(out)
+    train_seconds = float(log["wall_s"][-1]) if "wall_s" in log else None
+    episodes = {k: [v.item() if hasattr(v, "item") else v for v in vals]
+                for k, vals in evaluation["episodes"].items()}
+    result = dict(_header(run, command), limit=env.max_steps, summary=evaluation["summary"],
+                  episodes=episodes, eval_seed=EVAL_SEED,
+                  train={"agent_steps": int(row["agent_steps"]), "seconds": train_seconds,
+                         "threads": threads, "curve": _curve(log)},
+                  eval_seconds=eval_seconds)
+    _write_json(result_path(results_dir, run), result)
+    return _plain(result)
+
+
+def execute(kind: str, profile: str, run_id: str, work_dir: str | None = None,
+            results_dir: str | None = None, threads: int = 1, progress: bool = False,
+            command: str | None = None) -> dict:
+    """Run one run of a grid to the end (see the module docstring) and return its result.
+
+    Args:
+        kind: ``"perception"`` or ``"marl"``.
+        profile: the grid's profile.
+        run_id: the run's id.
+        work_dir: the work directory (default :func:`default_work_dir`).
+        results_dir: the results directory (default :func:`default_results_dir`).
+        threads: torch threads.
+        progress: show progress bars.
+        command: the command line to record in the result.
+
+    Returns:
+        The stored result.
+
+    Raises:
+        ValueError: no such run.
+    """
+    run = find_run(kind, profile, run_id)
+    work_dir = work_dir or default_work_dir(profile)
+    results_dir = results_dir or default_results_dir(profile)
+    fn = execute_perception if kind == "perception" else execute_marl
+    return fn(run, work_dir, results_dir, threads=threads, progress=progress, command=command)
+
+
+def run_command(run, work_dir: str | None = None, results_dir: str | None = None,
+                threads: int = 1) -> list[str]:
+    """The command line that runs one run (what ``--list`` prints).
+
+    Args:
+        run: the run.
+        work_dir: a work directory to pass on, or ``None`` for the default.
+        results_dir: a results directory to pass on, or ``None`` for the default.
+        threads: torch threads of the run.
+
+    Returns:
+        The arguments, ``hevbook`` first.
+    """
+    cmd = ["hevbook", "experiment", run.kind, "--profile", run.profile, "--run", run.id]
+    if work_dir:
+        cmd += ["--work", work_dir]
+    if results_dir:
+        cmd += ["--results", results_dir]
+    if threads != 1:
+        cmd += ["--threads", str(threads)]
+    return cmd
+
+
+def run_grid(kind: str, profile: str, jobs: int = 1, only: str | None = None,
+             work_dir: str | None = None, results_dir: str | None = None,
+             threads: int = 1, progress: bool = True) -> dict:
+    """Run every unfinished run of a grid, ``jobs`` child processes at a time.
+
+    Each child is ``python -m hevbook experiment KIND --run ID`` with its output in the work
+    directory's ``logs/``. An interruption (Ctrl-C, SIGTERM) is passed on to the children, which
+    checkpoint; running the same command again resumes.
+
+    Args:
+        kind: ``"perception"`` or ``"marl"``.
+        profile: the grid's profile.
+        jobs: runs at once.
+        only: a glob on run ids, or ``None`` for all.
+        work_dir: the work directory (default :func:`default_work_dir`).
+        results_dir: the results directory (default :func:`default_results_dir`).
+        threads: torch threads per run.
+        progress: a progress bar over the runs.
+
+    Returns:
+        ``{"finished": [ids], "failed": {id: log file}, "skipped": [ids already done]}``.
+
+    Raises:
+        ValueError: ``jobs`` is not a positive integer.
+    """
+    from tqdm import tqdm
+
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
+    work_dir = work_dir or default_work_dir(profile)
+    results_dir = results_dir or default_results_dir(profile)
+    runs = grid(kind, profile, only)
+    skipped = [r.id for r in runs if read_result(results_dir, r) is not None]
+    pending = [r for r in runs if r.id not in set(skipped)]
+    finished, failed, active = [], {}, {}
+    bar = tqdm(total=len(runs), initial=len(skipped), desc=f"{kind} grid ({profile})",
+               unit="run", disable=not progress, dynamic_ncols=True)
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+
+    def start(run):
+        log_path = os.path.join(work_dir, "logs", run.id.replace("/", "_") + ".log")
+        os.makedirs(os.path.dirname(log_path), exist_ok=True)
+        cmd = [sys.executable, "-m", "hevbook"] + run_command(
+            run, work_dir, results_dir, threads)[1:] + ["--no-progress"]
+        log = open(log_path, "a")
+        log.write(f"# {' '.join(cmd)}  ({datetime.now(timezone.utc).isoformat()})\n")
+        log.flush()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        active[proc] = (run, log, log_path)
+
+    def terminate(signum=None, frame=None):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    try:
+        while pending or active:
+            while pending and len(active) < jobs:
+                start(pending.pop(0))
+            time.sleep(0.5)
+            for proc in [p for p in active if p.poll() is not None]:
+                run, log, log_path = active.pop(proc)
+                log.close()
+                if proc.returncode == 0 and read_result(results_dir, run) is not None:
+                    finished.append(run.id)
+                else:
+                    failed[run.id] = log_path
+                    bar.write(f"{run.id} failed (exit {proc.returncode}); see {log_path}")
+                bar.update(1)
+    except KeyboardInterrupt:
+        for proc in active:
+            proc.send_signal(signal.SIGTERM)
+        for proc, (run, log, _) in active.items():
+            try:
+                proc.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            log.close()
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        bar.close()
+    return {"finished": finished, "failed": failed, "skipped": skipped}

@@ -1,0 +1,338 @@
+"""Summaries of finished runs: the paper's Table 2 (IoU) and Table 3 (episode length), with
+intervals across seeds, the baselines, and one verdict per claim.
+
+Summaries read whatever results are in a results directory, from any machine, and never run
+anything. A cell's figure is the interquartile mean over its seeds with a 95 % stratified-
+bootstrap interval (:mod:`hevbook.marl.stats`); a comparison is decided only by intervals that
+do not overlap:
+
+* ``reproduced``: the world-centric interval is better than each other frame's, whole;
+* ``not reproduced``: some other frame's interval is better than the world-centric one, whole;
+* ``inconclusive``: anything else (overlapping intervals, or a cell with fewer than
+  :data:`MIN_SEEDS` finished seeds: with one or two runs an interval says nothing).
+
+The paper's own figures are :data:`PAPER_TABLE2` and :data:`PAPER_TABLE3`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from ..marl.stats import probability_of_improvement, stratified_bootstrap_ci
+from .grid import FRAMES
+
+#: Table 2 of the paper: HEV-CVT validation IoU (%), one model per cell.
+PAPER_TABLE2 = {"push_block": {"world": 96.94, "ego": 63.87, "ego_forward": 64.22},
+                "dungeon_escape": {"world": 43.53, "ego": 13.47, "ego_forward": 26.07},
+                "planar_construction": {"world": 48.37, "ego": 35.45, "ego_forward": 10.16}}
+#: Table 3 of the paper: MA-POCA episode length, mean +- sd over successful episodes.
+PAPER_TABLE3 = {"push_block": {"world": (100.1, 40.6), "ego": (137.9, 53.5),
+                               "ego_forward": (124.9, 47.4)},
+                "dungeon_escape": {"world": (15.1, 0.81), "ego": (17.3, 0.87),
+                                   "ego_forward": (18.4, 1.44)},
+                "planar_construction": {"world": (176.9, 40.8), "ego": (233.8, 73.7),
+                                        "ego_forward": (239.8, 75.8)}}
+#: classes that stand still in every scene of an env (the map prior gets them right).
+STATIC_CLASSES = {"goal"}
+
+VERDICTS = ("reproduced", "not reproduced", "inconclusive")
+#: fewest seeds of a cell for a verdict.
+MIN_SEEDS = 3
+
+
+def load_results(results_dir: str, kind: str) -> list[dict]:
+    """Every stored result of one kind under a results directory, in id order.
+
+    Args:
+        results_dir: the results directory.
+        kind: ``"perception"`` or ``"marl"``.
+
+    Returns:
+        The result dicts.
+
+    Raises:
+        ValueError: an unknown kind.
+    """
+    if kind not in ("perception", "marl"):
+        raise ValueError(f"unknown experiment {kind!r}; allowed: ['perception', 'marl']")
+    root = os.path.join(results_dir, kind)
+    out = []
+    for dirpath, _, files in os.walk(root):
+        for name in sorted(files):
+            if name.endswith(".json"):
+                with open(os.path.join(dirpath, name)) as f:
+                    out.append(json.load(f))
+    return sorted(out, key=lambda r: r["id"])
+
+
+def interval(scores, seed: int = 0) -> dict:
+    """IQM and 95 % stratified-bootstrap interval of per-seed scores.
+
+    Args:
+        scores: one score per seed (``None`` entries are left out).
+        seed: seeds the bootstrap.
+
+    Returns:
+        ``{"iqm", "low", "high", "n", "runs"}``, or ``None`` without any score.
+    """
+    scores = np.asarray([s for s in scores if s is not None], dtype=np.float64)
+    if scores.size == 0:
+        return None
+    iqm, low, high = stratified_bootstrap_ci([scores], seed=seed)
+    return {"iqm": float(iqm), "low": float(low), "high": float(high), "n": int(scores.size),
+            "runs": scores.tolist()}
+
+
+def compare(world: dict | None, others: list[dict | None], higher_is_better: bool) -> str:
+    """The verdict of the world-centric interval against the other frames' (module docstring).
+
+    Args:
+        world: the world-centric cell's :func:`interval`.
+        others: the other frames' intervals (``None`` for a cell without runs).
+        higher_is_better: ``True`` for IoU, ``False`` for episode length.
+
+    Returns:
+        One of :data:`VERDICTS`.
+    """
+    cells = [world] + list(others)
+    if not others or any(c is None or c["n"] < MIN_SEEDS for c in cells):
+        return "inconclusive"
+
+    def better(a, b):  # a's interval wholly better than b's
+        return a["low"] > b["high"] if higher_is_better else a["high"] < b["low"]
+
+    if all(better(world, o) for o in others):
+        return "reproduced"
+    if any(better(o, world) for o in others):
+        return "not reproduced"
+    return "inconclusive"
+
+
+def _overall(verdicts: list[str]) -> str:
+    if verdicts and all(v == "reproduced" for v in verdicts):
+        return "reproduced"
+    if "not reproduced" in verdicts:
+        return "not reproduced"
+    return "inconclusive"
+
+
+def _p_improvement(a: dict | None, b: dict | None, higher_is_better: bool) -> float | None:
+    if a is None or b is None:
+        return None
+    x, y = np.asarray(a["runs"]), np.asarray(b["runs"])
+    if not higher_is_better:
+        x, y = -x, -y
+    return float(probability_of_improvement([x], [y]))
+
+
+def perception_table(results: list[dict]) -> dict:
+    """Table 2 from perception results: per dataset (row) and target frame (column), the pooled
+    IoU at 0.4 and each class's, for HEV-CVT, the map prior and the empty map; held-out
+    colours where a run has them; verdicts on the claim and on the moving classes.
+
+    Args:
+        results: perception results (:func:`load_results`).
+
+    Returns:
+        ``{"rows": {dataset: {"env", "classes", "cells": {frame: ...}, "verdict", ...}},
+        "claim": verdict, "moving_classes": verdict, "runs": n}``.
+    """
+    rows: dict[str, dict] = {}
+    for r in results:
+        name, frame = r["run"]["dataset"]["name"], r["run"]["target"]
+        row = rows.setdefault(name, {"env": r["run"]["dataset"]["env"], "classes": r["classes"],
+                                     "options": r["run"]["dataset"]["options"], "_runs": {}})
+        row["_runs"].setdefault(frame, []).append(r)
+    for name, row in rows.items():
+        cells = {}
+        for frame in FRAMES:
+            runs = row["_runs"].get(frame, [])
+            if not runs:
+                continue
+            cell = {"seeds": sorted(r["run"]["seed"] for r in runs),
+                    "train_minutes": float(np.mean([r["train"]["seconds"] for r in runs]) / 60)}
+            for who in ("model", "prior", "empty"):
+                cell[who] = {key: interval([r["validation"][who][key] for r in runs])
+                             for key in ["iou@0.4", "iou@0.5"]
+                             + [f"iou@0.4/{c}" for c in row["classes"]]}
+            if all(r.get("heldout") for r in runs):
+                cell["heldout"] = {who: {key: interval([r["heldout"][who][key] for r in runs])
+                                         for key in ["iou@0.4"]
+                                         + [f"iou@0.4/{c}" for c in row["classes"]]}
+                                   for who in ("model", "prior")}
+            cells[frame] = cell
+        del row["_runs"]
+        row["cells"] = cells
+        model = {f: c["model"]["iou@0.4"] for f, c in cells.items()}
+        others = [model.get(f) for f in FRAMES if f != "world"]
+        row["verdict"] = compare(model.get("world"), others, higher_is_better=True)
+        row["p_world_better"] = {f: _p_improvement(model.get("world"), model.get(f), True)
+                                 for f in FRAMES if f != "world"}
+        moving = [c for c in row["classes"] if c not in STATIC_CLASSES]
+        world = cells.get("world")
+        row["moving"] = {}
+        for c in moving:
+            key = f"iou@0.4/{c}"
+            beats_prior = (compare(world["model"][key], [world["prior"][key]], True)
+                           if world else "inconclusive")
+            vs_frames = compare(world["model"][key] if world else None,
+                                [cells[f]["model"][key] if f in cells else None
+                                 for f in FRAMES if f != "world"], True)
+            row["moving"][c] = {"world_beats_prior": beats_prior, "world_beats_ego": vs_frames}
+        paper = PAPER_TABLE2.get(row["env"])
+        row["paper"] = paper
+    return {"rows": rows, "claim": _overall([r["verdict"] for r in rows.values()]),
+            "moving_classes": _overall([m["world_beats_ego"] for r in rows.values()
+                                        for m in r["moving"].values()]),
+            "runs": len(results)}
+
+
+def marl_table(results: list[dict]) -> dict:
+    """Table 3 from MARL results: per env (and arena) and frame, success rate and episode length
+    (timeouts at the limit) across seeds, the paper-style mean +- sd over the successful
+    episodes of all seeds, the probability that world-centric teams finish sooner, verdicts.
+
+    Args:
+        results: MARL results (:func:`load_results`).
+
+    Returns:
+        ``{"rows": {cell: {"env", "preset", "cells": {frame: ...}, "verdict", ...}},
+        "claim": verdict, "runs": n}``.
+    """
+    rows: dict[str, dict] = {}
+    for r in results:
+        run = r["run"]
+        cell_name = run["env"] + ("-fixed" if run["arena"] == "fixed" else "")
+        row = rows.setdefault(cell_name, {"env": run["env"], "preset": run["preset"],
+                                          "arena": run["arena"], "limit": r["limit"],
+                                          "steps": run["steps"], "_runs": {}})
+        row["_runs"].setdefault(run["frame"], []).append(r)
+    for name, row in rows.items():
+        cells = {}
+        for frame in FRAMES:
+            runs = row["_runs"].get(frame, [])
+            if not runs:
+                continue
+            lengths = [length for r in runs
+                       for length, ok in zip(r["episodes"]["length"], r["episodes"]["success"])
+                       if ok]
+            cells[frame] = {
+                "seeds": sorted(r["run"]["seed"] for r in runs),
+                "success": interval([r["summary"]["success_rate"] for r in runs]),
+                "length": interval([r["summary"]["length_mean"] for r in runs]),
+                "paper_style": {"mean": float(np.mean(lengths)) if lengths else None,
+                                "sd": float(np.std(lengths)) if lengths else None,
+                                "episodes": len(lengths),
+                                "of": sum(len(r["episodes"]["length"]) for r in runs)},
+                "train_minutes": float(np.mean([r["train"]["seconds"] or 0 for r in runs]) / 60),
+            }
+        del row["_runs"]
+        row["cells"] = cells
+        length = {f: c["length"] for f, c in cells.items()}
+        others = [length.get(f) for f in FRAMES if f != "world"]
+        row["verdict"] = (compare(length.get("world"), others, higher_is_better=False)
+                          if row["arena"] == "rotated" or row["env"] == "planar_construction"
+                          else None)
+        row["p_world_better"] = {f: _p_improvement(length.get("world"), length.get(f), False)
+                                 for f in FRAMES if f != "world"}
+        row["paper"] = PAPER_TABLE3.get(row["env"])
+    claim = [r["verdict"] for r in rows.values() if r["verdict"] is not None]
+    return {"rows": rows, "claim": _overall(claim), "runs": len(results)}
+
+
+def _fmt(iv: dict | None, scale: float = 1.0, digits: int = 1) -> str:
+    if iv is None:
+        return "-"
+    return (f"{scale * iv['iqm']:.{digits}f} [{scale * iv['low']:.{digits}f}, "
+            f"{scale * iv['high']:.{digits}f}] (n={iv['n']})")
+
+
+def perception_markdown(table: dict) -> str:
+    """Table 2 as Markdown: pooled IoU (%) per frame beside the paper, then per class.
+
+    Args:
+        table: from :func:`perception_table`.
+    """
+    lines = ["| dataset | " + " | ".join(FRAMES) + " | paper (world / ego / ego_forward) "
+             "| verdict |", "|---" * (len(FRAMES) + 3) + "|"]
+    for name, row in table["rows"].items():
+        cells = [_fmt(row["cells"].get(f, {}).get("model", {}).get("iou@0.4"), 100)
+                 for f in FRAMES]
+        paper = " / ".join(f"{row['paper'][f]:.1f}" for f in FRAMES) if row["paper"] else "-"
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {paper} | {row['verdict']} |")
+    lines += ["", "Per class, IoU at 0.4 (%): HEV-CVT / map prior / empty", "",
+              "| dataset | frame | class | HEV-CVT | map prior | held-out colours (HEV-CVT / "
+              "prior) |", "|---" * 6 + "|"]
+    for name, row in table["rows"].items():
+        for frame, cell in row["cells"].items():
+            for c in ["pooled"] + row["classes"]:
+                key = "iou@0.4" if c == "pooled" else f"iou@0.4/{c}"
+                held = "-"
+                if "heldout" in cell:
+                    held = (f"{_fmt(cell['heldout']['model'][key], 100)} / "
+                            f"{_fmt(cell['heldout']['prior'][key], 100)}")
+                lines.append(f"| {name} | {frame} | {c} | {_fmt(cell['model'][key], 100)} | "
+                             f"{_fmt(cell['prior'][key], 100)} | {held} |")
+    lines += ["", f"Claim (world-centric beats both ego frames, pooled): **{table['claim']}**; "
+              f"on the moving classes: **{table['moving_classes']}**.", ""]
+    for name, row in table["rows"].items():
+        lines.append(f"* {name}: pooled **{row['verdict']}**; " + "; ".join(
+            f"{c}: world beats the map prior **{m['world_beats_prior']}**, beats the ego frames "
+            f"**{m['world_beats_ego']}**" for c, m in row["moving"].items()))
+    return "\n".join(lines) + "\n"
+
+
+def marl_markdown(table: dict) -> str:
+    """Table 3 as Markdown: episode length and success per frame beside the paper.
+
+    Args:
+        table: from :func:`marl_table`.
+    """
+    lines = ["| env (preset, arena) | frame | success | length (timeouts at the limit) | "
+             "paper-style mean +- sd | paper | P(world shorter) |", "|---" * 7 + "|"]
+    for name, row in table["rows"].items():
+        for frame, cell in row["cells"].items():
+            ps = cell["paper_style"]
+            style = (f"{ps['mean']:.1f} +- {ps['sd']:.1f} ({ps['episodes']}/{ps['of']})"
+                     if ps["mean"] is not None else f"- (0/{ps['of']})")
+            paper = (f"{row['paper'][frame][0]:.1f} +- {row['paper'][frame][1]:.1f}"
+                     if row["paper"] else "-")
+            p = row["p_world_better"].get(frame)
+            lines.append(f"| {row['env']} ({row['preset']}, {row['arena']}) | {frame} | "
+                         f"{_fmt(cell['success'], 1, 2)} | {_fmt(cell['length'])} | {style} | "
+                         f"{paper} | {'-' if p is None else f'{p:.2f}'} |")
+    lines += ["", "Verdicts: " + ", ".join(f"{name}: **{row['verdict']}**"
+                                           for name, row in table["rows"].items()
+                                           if row["verdict"] is not None)
+              + f"; claim: **{table['claim']}**."]
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(results_dir: str, kind: str) -> dict:
+    """Summarise a results directory's runs of one kind into ``table2.json`` / ``table2.md``
+    (perception) or ``table3.json`` / ``table3.md`` (marl) beside them.
+
+    Args:
+        results_dir: the results directory.
+        kind: ``"perception"`` or ``"marl"``.
+
+    Returns:
+        The table.
+    """
+    from .runner import _write_json
+
+    results = load_results(results_dir, kind)
+    if kind == "perception":
+        table, md, stem = perception_table(results), perception_markdown, "table2"
+    else:
+        table, md, stem = marl_table(results), marl_markdown, "table3"
+    _write_json(os.path.join(results_dir, stem + ".json"), table)
+    from ..data.format import write_atomic
+
+    text = md(table)
+    write_atomic(os.path.join(results_dir, stem + ".md"), lambda f: f.write(text.encode()))
+    table["markdown"] = text
+    return table

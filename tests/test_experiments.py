@@ -1,0 +1,183 @@
+"""The experiment grids, their runner and their tables."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from hevbook import experiments
+from hevbook.cli import main
+from hevbook.experiments import tables
+from hevbook.experiments.grid import ENV_ORDER
+
+
+@pytest.mark.parametrize("profile", ["ci", "book", "paper"])
+def test_grids_list_every_cell_once_push_block_first_seed_by_seed(profile):
+    for kind in ("perception", "marl"):
+        runs = experiments.grid(kind, profile)
+        ids = [r.id for r in runs]
+        assert len(ids) == len(set(ids))
+        envs = [r.env for r in runs]
+        assert envs == sorted(envs, key=ENV_ORDER.index)  # Push Block, Dungeon Escape, Planar
+        for env in ENV_ORDER:
+            seeds = [r.seed for r in runs if r.env == env]
+            assert seeds == sorted(seeds)  # seed 0 of every cell before seed 1
+            frames = {r.target if kind == "perception" else r.frame for r in runs if r.env == env}
+            assert frames == set(experiments.FRAMES)
+    if profile != "ci":  # enough seeds for an interval
+        assert min(len({r.seed for r in experiments.grid("marl", profile)}), 99) >= 5
+        assert len({r.seed for r in experiments.grid("perception", profile)}) >= 3
+
+
+def test_the_grids_hold_the_settings_the_tables_need():
+    perception = experiments.grid("perception", "book")
+    names = {r.dataset.name for r in perception}
+    assert {"push_block-fixed", "push_block-rotated", "dungeon_escape",
+            "planar_construction"} <= names
+    fixed = next(r for r in perception if r.dataset.name == "push_block-fixed")
+    assert fixed.dataset.options == {"rotate_arena": False}
+    planar = next(r for r in perception if r.env == "planar_construction")
+    assert planar.heldout is not None
+    assert planar.dataset.options["color_hues"] != planar.heldout.options["color_hues"]
+    marl = experiments.grid("marl", "book")
+    assert {r.id for r in marl if r.arena == "fixed" and r.env == "push_block"} == {
+        f"marl/push_block-fixed/world/seed{k}" for k in range(5)}
+    paper = experiments.grid("marl", "paper")
+    assert all(r.preset is None for r in paper) and min(r.steps for r in paper) >= 15_000_000
+    assert experiments.grid_cost("book")["total_cpu_hours"] <= 20.0
+
+
+def test_bad_grid_requests_say_what_is_allowed():
+    with pytest.raises(ValueError, match=r"unknown experiment 'rl'; allowed: \['perception', "
+                                         r"'marl'\]"):
+        experiments.grid("rl", "book")
+    with pytest.raises(ValueError, match=r"unknown grid profile 'huge'; allowed"):
+        experiments.grid("marl", "huge")
+    with pytest.raises(ValueError, match=r"--only 'marl/chess/\*' matches no run"):
+        experiments.grid("marl", "book", only="marl/chess/*")
+    with pytest.raises(ValueError, match=r"no run 'marl/x' in the book marl grid"):
+        experiments.find_run("marl", "book", "marl/x")
+    assert [r.id for r in experiments.grid("marl", "book", only="marl/push_block/ego/*")] == [
+        f"marl/push_block/ego/seed{k}" for k in range(5)]
+
+
+def _perception_result(dataset, target, seed, pooled, agent, prior_agent=0.1):
+    row = lambda p, a: {"iou@0.4": p, "iou@0.5": p, "iou@0.4/agent": a,  # noqa: E731
+                        "iou@0.4/goal": 1.0}
+    return {"id": f"perception/{dataset}/{target}/seed{seed}", "classes": ["agent", "goal"],
+            "run": {"dataset": {"name": dataset, "env": "push_block", "options": {}},
+                    "target": target, "seed": seed},
+            "validation": {"model": row(pooled, agent), "prior": row(0.3, prior_agent),
+                           "empty": row(0.0, 0.0)},
+            "heldout": None, "train": {"seconds": 60.0}}
+
+
+def test_perception_verdicts_need_separate_intervals_and_three_seeds():
+    results = []
+    for seed in range(3):
+        results += [_perception_result("a", "world", seed, 0.8 + 0.01 * seed, 0.5 + 0.01 * seed),
+                    _perception_result("a", "ego", seed, 0.5 + 0.01 * seed, 0.6 + 0.01 * seed),
+                    _perception_result("a", "ego_forward", seed, 0.4, 0.3)]
+    table = tables.perception_table(results)
+    row = table["rows"]["a"]
+    assert row["verdict"] == "reproduced" and table["claim"] == "reproduced"
+    assert row["p_world_better"] == {"ego": 1.0, "ego_forward": 1.0}
+    # on agents, ego beats world: the moving-class verdict says so; the goal is static
+    assert row["moving"] == {"agent": {"world_beats_prior": "reproduced",
+                                       "world_beats_ego": "not reproduced"}}
+    assert table["moving_classes"] == "not reproduced"
+    few = tables.perception_table([r for r in results if r["run"]["seed"] < 2])
+    assert few["rows"]["a"]["verdict"] == "inconclusive"  # two seeds say nothing
+    md = tables.perception_markdown(table)
+    assert "| a |" in md and "reproduced" in md
+
+
+def _marl_result(env, frame, seed, lengths, success, arena="rotated"):
+    return {"id": f"marl/{env}/{frame}/seed{seed}", "limit": 50,
+            "run": {"env": env, "frame": frame, "seed": seed, "preset": "tiny", "arena": arena,
+                    "steps": 1000},
+            "summary": {"success_rate": float(np.mean(success)),
+                        "length_mean": float(np.mean(lengths))},
+            "episodes": {"length": lengths, "success": success},
+            "train": {"seconds": 30.0}}
+
+
+def test_marl_verdicts_read_shorter_episodes_as_better():
+    results = []
+    for seed in range(3):
+        results += [_marl_result("push_block", "world", seed, [20 + seed, 30], [True, True]),
+                    _marl_result("push_block", "ego", seed, [40 + seed, 50], [True, False]),
+                    _marl_result("push_block", "ego_forward", seed, [45, 50 - seed],
+                                 [True, False]),
+                    _marl_result("push_block", "world", seed, [25, 25], [True, True], "fixed")]
+    table = tables.marl_table(results)
+    row = table["rows"]["push_block"]
+    assert row["verdict"] == "reproduced" and table["claim"] == "reproduced"
+    assert row["cells"]["ego"]["paper_style"]["episodes"] == 3  # successes only
+    assert row["cells"]["ego"]["paper_style"]["mean"] == pytest.approx(41.0)
+    assert table["rows"]["push_block-fixed"]["verdict"] is None  # a world-only row
+    flipped = [dict(r, run=dict(r["run"], frame={"world": "ego", "ego": "world"}.get(
+        r["run"]["frame"], r["run"]["frame"]))) for r in results]
+    assert tables.marl_table(flipped)["rows"]["push_block"]["verdict"] == "not reproduced"
+    assert "push_block (tiny, rotated)" in tables.marl_markdown(table)
+
+
+def test_a_marl_run_trains_evaluates_stores_and_is_not_run_twice(tmp_path):
+    work, results = str(tmp_path / "work"), str(tmp_path / "results")
+    run_id = "marl/push_block/ego/seed1"
+    out = experiments.execute("marl", "ci", run_id, work, results)
+    path = os.path.join(results, run_id + ".json")
+    stored = json.loads(open(path).read())
+    assert stored["id"] == run_id and stored["run"]["frame"] == "ego"
+    assert stored["run"]["preset"] == "tiny" and stored["commit"] is not None
+    assert stored["train"]["agent_steps"] >= stored["run"]["steps"]
+    assert len(stored["episodes"]["length"]) == stored["run"]["eval_episodes"]
+    assert 0.0 <= stored["summary"]["success_rate"] <= 1.0
+    assert 1 <= stored["summary"]["length_mean"] <= stored["limit"]
+    assert out["summary"] == stored["summary"]
+    mtime = os.path.getmtime(path)
+    again = experiments.execute("marl", "ci", run_id, work, results)
+    assert again == stored and os.path.getmtime(path) == mtime
+    # a stored result of another config is not taken for this run's
+    stored["run"]["steps"] += 1
+    open(path, "w").write(json.dumps(stored))
+    assert experiments.read_result(results, experiments.find_run("marl", "ci", run_id)) is None
+
+
+def test_a_perception_run_records_trains_and_scores_against_both_baselines(tmp_path):
+    work, results = str(tmp_path / "work"), str(tmp_path / "results")
+    run_id = "perception/planar_construction/world/seed0"
+    out = experiments.execute("perception", "ci", run_id, work, results)
+    assert out["classes"] == ["puck", "agent"]
+    for who in ("model", "prior", "empty"):
+        for key in ("iou@0.4", "iou@0.4/puck", "iou@0.4/agent"):
+            assert 0.0 <= out["validation"][who][key] <= 1.0
+    assert out["validation"]["empty"]["iou@0.4"] == 0.0
+    assert out["heldout"]["dataset"] == "planar_construction-heldout-colours"
+    assert out["heldout"]["samples"] > 0
+    assert out["train"]["steps"] == 4
+    # the datasets are recorded once, then shared
+    manifests = [os.path.join(work, "data", name, "manifest.json") for name in
+                 ("planar_construction", "planar_construction-heldout-colours")]
+    assert all(os.path.isfile(m) for m in manifests)
+    heldout = json.loads(open(manifests[1]).read())
+    assert heldout["env_options"]["color_hues"] == [300.0, 360.0]
+
+
+def test_the_command_lists_runs_estimates_and_refuses_bad_input(tmp_path, capsys):
+    assert main(["experiment", "marl", "--profile", "book", "--list",
+                 "--only", "marl/push_block/world/*"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == ("hevbook experiment marl --profile book --run "
+                        "marl/push_block/world/seed0")
+    assert len(lines) == 5
+    assert main(["experiment", "perception", "--profile", "book", "--cost"]) == 0
+    assert "CPU-hours" in capsys.readouterr().out
+    assert main(["experiment", "marl", "--profile", "ci", "--run", "marl/nope"]) == 2
+    assert "no run 'marl/nope'" in capsys.readouterr().err
+    assert main(["experiment", "marl", "--profile", "ci", "--jobs", "0", "--results",
+                 str(tmp_path)]) == 2
+    assert "jobs must be a positive integer, got 0" in capsys.readouterr().err
+    assert main(["experiment", "marl", "--summary", "--results", str(tmp_path)]) == 0
+    assert (tmp_path / "table3.md").is_file()
