@@ -113,6 +113,8 @@ class MarlRun:
         preset: the env preset trained and evaluated on (``None``: the paper's task).
         arena: ``"rotated"`` (the env's default, a random goal side) or ``"fixed"``.
         eval_episodes: evaluation episodes (seeds from ``hevbook.marl.evaluate.EVAL_SEED``).
+        settings: :class:`~hevbook.marl.poca.POCAConfig` fields that differ from the stock
+            values, as ``(name, value)`` pairs (:data:`MARL_SETTINGS`).
     """
 
     profile: str
@@ -123,6 +125,7 @@ class MarlRun:
     preset: str | None
     arena: str = "rotated"
     eval_episodes: int = 100
+    settings: tuple = ()
     kind: str = field(default="marl", init=False)
 
     @property
@@ -157,17 +160,27 @@ _SCALE = {
                   marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100),
 }
 
-#: per profile and env: ``(preset, agent steps)`` of the MARL grid. The book presets are the
-#: smallest versions of each task (see each env's ``PRESETS``); the paper trains the full tasks
-#: for ML-Agents' stock step counts (REFERENCE.md section 9).
+#: per profile and env: ``(preset, agent steps)`` of the MARL grid. The book presets are small
+#: versions of each task (see each env's ``PRESETS``): Push Block ``tiny`` (one block a unit
+#: from the goal, 50 decisions) is learnt within the budget (a success rate of 0.15 to 0.35
+#: after 400 k agent steps, world frame); Planar Construction ``stage0`` (1,000 decisions) was
+#: not (0.05 after 400 k), so its 300-decision ``small`` is used; the Dungeon Escape preset has
+#: not been probed yet. The paper trains the full tasks for ML-Agents' stock step counts
+#: (REFERENCE.md section 9).
 MARL_TASKS = {
     "ci": {"push_block": ("tiny", 2_048), "dungeon_escape": ("slow_dragon", 2_048),
            "planar_construction": ("stage0", 2_048)},
     "book": {"push_block": ("tiny", 1_000_000), "dungeon_escape": ("slow_dragon", 1_000_000),
-             "planar_construction": ("stage0", 1_000_000)},
+             "planar_construction": ("small", 700_000)},
     "paper": {"push_block": (None, 15_000_000), "dungeon_escape": (None, 20_000_000),
               "planar_construction": (None, 20_000_000)},
 }
+
+#: per profile: MA-POCA settings that differ from the stock ones (REFERENCE.md section 9). At
+#: the book budget a minibatch of 256 takes four gradient steps where 1,024 takes one, for about
+#: the same compute: on Push Block ``tiny`` (world frame, seed 0) it reached a success rate of
+#: 0.35 after 280 k agent steps where the stock minibatch reached 0.17.
+MARL_SETTINGS = {"ci": (("minibatch", 256),), "book": (("minibatch", 256),), "paper": ()}
 
 #: first episode seed of each dataset (far from the chapters' seeds and from each other).
 _DATASET_SEEDS = {"push_block-fixed": 10_000, "push_block-rotated": 20_000,
@@ -255,7 +268,7 @@ def marl_grid(profile: str) -> list[MarlRun]:
                 cells = [(frame, "fixed") for frame in FRAMES]
             for frame, arena in cells:
                 runs.append(MarlRun(profile, env, frame, seed, steps, preset, arena,
-                                    s["eval_episodes"]))
+                                    s["eval_episodes"], MARL_SETTINGS[profile]))
     return runs
 
 
@@ -307,9 +320,13 @@ def find_run(kind: str, profile: str, run_id: str):
                      f".. {ids[-1]!r} ({len(ids)} runs; --list prints them)")
 
 
-#: measured costs used by :func:`grid_cost`: seconds per perception step (batch 8, CNN, one
-#: thread), per 1,000 MARL agent steps (one thread), per recorded sample.
-_COST = {"perception_step_s": 0.30, "marl_kilostep_s": 0.75, "record_sample_s": 0.01}
+#: costs used by :func:`grid_cost`, measured on this project's 2-core machine with one thread a
+#: run beside one other run: seconds per perception step (batch 8, CNN, 120 x 56), per 1,000
+#: MARL agent steps of each env (Push Block ``tiny`` 1,400 agent steps/s, Planar Construction
+#: ``stage0`` 750; Dungeon Escape not yet measured, taken as Push Block's), per recorded sample.
+_COST = {"perception_step_s": 0.29, "record_sample_s": 0.01,
+         "marl_kilostep_s": {"push_block": 0.71, "dungeon_escape": 0.71,
+                             "planar_construction": 1.33}}
 
 
 def grid_cost(profile: str) -> dict:
@@ -326,7 +343,7 @@ def grid_cost(profile: str) -> dict:
     marl = marl_grid(profile)
     record = sum(d.episodes * d.max_steps for d in datasets(profile).values())
     hours = {"perception": sum(r.steps for r in perception) * _COST["perception_step_s"] / 3600,
-             "marl": sum(r.steps for r in marl) / 1000 * _COST["marl_kilostep_s"] / 3600,
+             "marl": sum(r.steps / 1000 * _COST["marl_kilostep_s"][r.env] for r in marl) / 3600,
              "datasets": record * _COST["record_sample_s"] / 3600}
     return {"runs": {"perception": len(perception), "marl": len(marl)},
             "cpu_hours": hours, "total_cpu_hours": sum(hours.values())}

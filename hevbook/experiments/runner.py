@@ -274,7 +274,8 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
         return done
     out = os.path.join(work_dir, run.id)
     config = POCAConfig(env=run.env, frame=run.frame, preset=run.preset,
-                        env_options=run.env_options(), seed=run.seed, threads=threads)
+                        env_options=run.env_options(), seed=run.seed, threads=threads,
+                        **dict(run.settings))
     resume = os.path.isfile(os.path.join(out, CHECKPOINT))
     if resume or not os.path.isdir(out):
         pass
