@@ -553,13 +553,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.set_defaults(func=_cmd_evaluate)
 
-    p = sub.add_parser("experiment", help="the grids of runs behind the paper's two tables: "
-                       "run them, list them, summarise them",
+    p = sub.add_parser("experiment", help="the grids of runs behind the paper's two tables "
+                       "and the closed loop: run them, list them, summarise them",
                        description="The (env x frame x seed) grid of one kind of experiment, "
                        "resumable: with no option, run every unfinished run (--jobs at a time) "
                        "and summarise; --list prints one command per run for another "
                        "scheduler; --run runs one; --summary only summarises the results there.")
-    p.add_argument("kind", choices=["perception", "marl"], help="which grid")
+    p.add_argument("kind", choices=["perception", "marl", "loop"], help="which grid")
     p.add_argument("--profile", default=None,
                    help="ci, book or paper (default: $HEVBOOK_PROFILE, else book)")
     p.add_argument("--list", action="store_true", help="print one command per run and stop")

@@ -44,6 +44,7 @@ MODULES = [
     "hevbook.perception.baselines",
     "hevbook.perception.train",
     "hevbook.perception.benchmark",
+    "hevbook.perception.closed_loop",
     "hevbook.marl.stats",
     "hevbook.marl.networks",
     "hevbook.marl.ppo_sb3",

@@ -14,6 +14,9 @@ from hevbook.experiments.grid import ENV_ORDER
 
 @pytest.mark.parametrize("profile", ["ci", "book", "paper"])
 def test_grids_list_every_cell_once_push_block_first_seed_by_seed(profile):
+    loop = experiments.grid("loop", profile)
+    assert {r.team.id for r in loop} <= {r.id for r in experiments.grid("marl", profile)}
+    assert len({r.perception.id for r in loop}) == 3  # one model per env
     for kind in ("perception", "marl"):
         runs = experiments.grid(kind, profile)
         ids = [r.id for r in runs]
@@ -50,7 +53,7 @@ def test_the_grids_hold_the_settings_the_tables_need():
 
 def test_bad_grid_requests_say_what_is_allowed():
     with pytest.raises(ValueError, match=r"unknown experiment 'rl'; allowed: \['perception', "
-                                         r"'marl'\]"):
+                                         r"'marl', 'loop'\]"):
         experiments.grid("rl", "book")
     with pytest.raises(ValueError, match=r"unknown grid profile 'huge'; allowed"):
         experiments.grid("marl", "huge")
@@ -163,6 +166,24 @@ def test_a_perception_run_records_trains_and_scores_against_both_baselines(tmp_p
     assert all(os.path.isfile(m) for m in manifests)
     heldout = json.loads(open(manifests[1]).read())
     assert heldout["env_options"]["color_hues"] == [300.0, 360.0]
+
+
+def test_a_closed_loop_run_trains_its_team_and_model_once_and_plays_three_variants(tmp_path):
+    work, results = str(tmp_path / "work"), str(tmp_path / "results")
+    run = experiments.find_run("loop", "ci", "loop/push_block/seed0")
+    assert run.team.frame == "world" and run.perception.target == "world"
+    assert run.perception.dataset.options["n_agents"] == 2  # the team's own preset
+    out = experiments.execute("loop", "ci", run.id, work, results)
+    assert set(out["variants"]) == {"ground_truth", "predicted", "blind"}
+    for variant in out["variants"].values():
+        assert len(variant["episodes"]["length"]) == run.episodes
+    team = json.loads(open(os.path.join(results, run.team.id + ".json")).read())
+    assert team["id"] == run.team.id  # the team's own result, stored as a MARL run's
+    model = os.path.join(results, "loop-models", run.perception.id + ".json")
+    assert os.path.isfile(model)  # kept apart from Table 2
+    assert "perception" not in os.listdir(results)
+    table = tables.loop_table(tables.load_results(results, "loop"))
+    assert table["rows"]["push_block"]["length_cost"]["n"] == 1
 
 
 def test_the_command_lists_runs_estimates_and_refuses_bad_input(tmp_path, capsys):

@@ -1,13 +1,13 @@
-"""Experiments: the (env x frame x seed) grids behind the paper's two tables, their runner and
-their summaries (``hevbook experiment perception|marl``)."""
+"""Experiments: the (env x frame x seed) grids behind the paper's two tables and the closed
+loop, their runner and their summaries (``hevbook experiment perception|marl|loop``)."""
 
-from .grid import (FRAMES, DatasetSpec, MarlRun, PerceptionRun, datasets, find_run, grid,
-                   grid_cost, marl_grid, perception_grid)
+from .grid import (FRAMES, DatasetSpec, LoopRun, MarlRun, PerceptionRun, datasets, find_run,
+                   grid, grid_cost, loop_grid, marl_grid, perception_grid)
 from .runner import (default_results_dir, default_work_dir, ensure_dataset, execute,
                      read_result, run_command, run_grid)
-from .tables import load_results, marl_table, perception_table
+from .tables import load_results, loop_table, marl_table, perception_table
 
-__all__ = ["FRAMES", "DatasetSpec", "MarlRun", "PerceptionRun", "datasets", "find_run", "grid",
+__all__ = ["FRAMES", "DatasetSpec", "LoopRun", "loop_grid", "loop_table", "MarlRun", "PerceptionRun", "datasets", "find_run", "grid",
            "grid_cost", "marl_grid", "perception_grid", "default_results_dir",
            "default_work_dir", "ensure_dataset", "execute", "read_result", "run_command",
            "run_grid", "load_results", "marl_table", "perception_table"]

@@ -14,6 +14,9 @@ perception         HEV-CVT trained on one recorded dataset per env (Push Block t
 marl               MA-POCA teams for each env, frame and seed on a preset of the task that
                    the profile's budget can learn; Push Block also trains world-frame teams
                    with the arena fixed
+loop               the world-frame teams of ``marl`` acting on HEV-CVT's predicted map, beside
+                   the same teams on the ground-truth grid; the model is trained on scenes of
+                   the teams' own preset
 =================  ==========================================================================
 
 Order: Push Block first, both tables, then Dungeon Escape, then Planar Construction; within an
@@ -32,7 +35,7 @@ from dataclasses import asdict, dataclass, field
 
 FRAMES = ("world", "ego", "ego_forward")
 ENV_ORDER = ("push_block", "dungeon_escape", "planar_construction")
-KINDS = ("perception", "marl")
+KINDS = ("perception", "marl", "loop")
 
 
 @dataclass(frozen=True)
@@ -146,18 +149,54 @@ class MarlRun:
         return dict(asdict(self), id=self.id)
 
 
+@dataclass(frozen=True)
+class LoopRun:
+    """One closed-loop evaluation: a trained world-frame team on a predicted map.
+
+    Attributes:
+        profile: the grid's profile.
+        team: the :class:`MarlRun` whose team plays (world frame).
+        perception: the :class:`PerceptionRun` whose model predicts the map (world target, on
+            scenes of the team's preset).
+        episodes: evaluation episodes per variant (the same seeds for every variant).
+    """
+
+    profile: str
+    team: MarlRun
+    perception: PerceptionRun
+    episodes: int = 100
+    kind: str = field(default="loop", init=False)
+
+    @property
+    def id(self) -> str:
+        return f"loop/{self.team.cell}/seed{self.team.seed}"
+
+    @property
+    def env(self) -> str:
+        return self.team.env
+
+    @property
+    def seed(self) -> int:
+        return self.team.seed
+
+    def to_dict(self) -> dict:
+        """The run as plain data (what its result file records), with its ``id``."""
+        return dict(asdict(self), id=self.id)
+
+
 # -- the grids ----------------------------------------------------------------------------------
 
 #: per profile: image size, dataset episodes and decisions, perception steps, backbone,
 #: perception seeds, MARL seeds, evaluation episodes.
 _SCALE = {
     "ci": dict(image=(120, 56), episodes=2, decisions=12, steps=4, backbone="cnn",
-               perception_seeds=(0,), marl_seeds=(0, 1), eval_episodes=2),
+               perception_seeds=(0,), marl_seeds=(0, 1), eval_episodes=2, loop_episodes=2),
     "book": dict(image=(120, 56), episodes=250, decisions=80, steps=3000, backbone="cnn",
-                 perception_seeds=(0, 1, 2), marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100),
+                 perception_seeds=(0, 1, 2), marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100,
+                 loop_episodes=50),
     "paper": dict(image=(480, 224), episodes=2000, decisions=80, steps=100_000,
                   backbone="efficientnet-b4", perception_seeds=(0, 1, 2),
-                  marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100),
+                  marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100, loop_episodes=100),
 }
 
 #: per profile and env: ``(preset, agent steps)`` of the MARL grid. The book presets are small
@@ -170,8 +209,8 @@ _SCALE = {
 MARL_TASKS = {
     "ci": {"push_block": ("tiny", 2_048), "dungeon_escape": ("slow_dragon", 2_048),
            "planar_construction": ("stage0", 2_048)},
-    "book": {"push_block": ("tiny", 1_000_000), "dungeon_escape": ("slow_dragon", 1_000_000),
-             "planar_construction": ("small", 700_000)},
+    "book": {"push_block": ("tiny", 1_000_000), "dungeon_escape": ("slow_dragon", 800_000),
+             "planar_construction": ("small", 500_000)},
     "paper": {"push_block": (None, 15_000_000), "dungeon_escape": (None, 20_000_000),
               "planar_construction": (None, 20_000_000)},
 }
@@ -185,7 +224,7 @@ MARL_SETTINGS = {"ci": (("minibatch", 256),), "book": (("minibatch", 256),), "pa
 #: first episode seed of each dataset (far from the chapters' seeds and from each other).
 _DATASET_SEEDS = {"push_block-fixed": 10_000, "push_block-rotated": 20_000,
                   "dungeon_escape": 30_000, "planar_construction": 40_000,
-                  "planar_construction-heldout-colours": 50_000}
+                  "planar_construction-heldout-colours": 50_000, "loop": 60_000}
 
 #: Planar Construction's colour split: training hues and held-out hues, in degrees.
 TRAIN_HUES = (0.0, 300.0)
@@ -272,11 +311,46 @@ def marl_grid(profile: str) -> list[MarlRun]:
     return runs
 
 
+def _preset_options(env: str, preset: str | None) -> dict:
+    from ..envs import ENVS
+
+    return dict(ENVS[env].PRESETS[preset]) if preset is not None else {}
+
+
+def loop_grid(profile: str) -> list[LoopRun]:
+    """The closed-loop runs of a profile: every world-frame team of the MARL grid (rotated
+    arena), each with the one model trained on its preset's scenes.
+
+    Args:
+        profile: ``"ci"``, ``"book"`` or ``"paper"``.
+
+    Returns:
+        A list of :class:`LoopRun`.
+    """
+    _check_profile(profile)
+    s = _SCALE[profile]
+    runs = []
+    for env in ENV_ORDER:
+        preset, _ = MARL_TASKS[profile][env]
+        options = _preset_options(env, preset)
+        name = f"{env}-{preset}" if preset else f"{env}-task"
+        dataset = DatasetSpec(name, env, {k: v for k, v in options.items() if k != "max_steps"},
+                              s["episodes"], int(options.get("max_steps", s["decisions"])),
+                              _DATASET_SEEDS["loop"] + 1000 * ENV_ORDER.index(env),
+                              tuple(s["image"]))
+        model = PerceptionRun(profile, dataset, "world", 0, s["steps"], backbone=s["backbone"])
+        for team in marl_grid(profile):
+            if team.env == env and team.frame == "world" and (
+                    team.arena == "rotated" or env == "planar_construction"):
+                runs.append(LoopRun(profile, team, model, s["loop_episodes"]))
+    return runs
+
+
 def grid(kind: str, profile: str, only: str | None = None) -> list:
     """The runs of one kind of grid, optionally those whose id matches a glob.
 
     Args:
-        kind: ``"perception"`` or ``"marl"``.
+        kind: ``"perception"``, ``"marl"`` or ``"loop"``.
         profile: ``"ci"``, ``"book"`` or ``"paper"``.
         only: a glob on run ids (``"marl/push_block/*"``), or ``None`` for all.
 
@@ -288,7 +362,7 @@ def grid(kind: str, profile: str, only: str | None = None) -> list:
     """
     if kind not in KINDS:
         raise ValueError(f"unknown experiment {kind!r}; allowed: {list(KINDS)}")
-    runs = perception_grid(profile) if kind == "perception" else marl_grid(profile)
+    runs = {"perception": perception_grid, "marl": marl_grid, "loop": loop_grid}[kind](profile)
     if only is not None:
         picked = [r for r in runs if fnmatch.fnmatchcase(r.id, only)]
         if not picked:
@@ -302,7 +376,7 @@ def find_run(kind: str, profile: str, run_id: str):
     """The run of a grid with this id.
 
     Args:
-        kind: ``"perception"`` or ``"marl"``.
+        kind: ``"perception"``, ``"marl"`` or ``"loop"``.
         profile: ``"ci"``, ``"book"`` or ``"paper"``.
         run_id: the run's ``id``, e.g. ``"marl/push_block/world/seed0"``.
 
@@ -321,10 +395,11 @@ def find_run(kind: str, profile: str, run_id: str):
 
 
 #: costs used by :func:`grid_cost`, measured on this project's 2-core machine with one thread a
-#: run beside one other run: seconds per perception step (batch 8, CNN, 120 x 56), per 1,000
+#: run beside one other run: seconds per perception step (batch 8, CNN, 120 x 56), per closed-loop
+#: decision (rendering and one HEV-CVT inference; an estimate), per 1,000
 #: MARL agent steps of each env (Push Block ``tiny`` 1,400 agent steps/s, Planar Construction
 #: ``stage0`` 750; Dungeon Escape not yet measured, taken as Push Block's), per recorded sample.
-_COST = {"perception_step_s": 0.29, "record_sample_s": 0.01,
+_COST = {"perception_step_s": 0.29, "record_sample_s": 0.01, "loop_decision_s": 0.02,
          "marl_kilostep_s": {"push_block": 0.71, "dungeon_escape": 0.71,
                              "planar_construction": 1.33}}
 
@@ -341,8 +416,16 @@ def grid_cost(profile: str) -> dict:
     """
     perception = perception_grid(profile)
     marl = marl_grid(profile)
+    models = {r.perception.id: r.perception for r in loop_grid(profile)}
     record = sum(d.episodes * d.max_steps for d in datasets(profile).values())
+    record += sum(m.dataset.episodes * m.dataset.max_steps for m in models.values())
+    # at most: every evaluation episode of the predicted variant (the one that renders) played
+    # to the preset's limit
+    loop = sum(r.episodes * r.perception.dataset.max_steps
+               for r in loop_grid(profile)) * _COST["loop_decision_s"]
     hours = {"perception": sum(r.steps for r in perception) * _COST["perception_step_s"] / 3600,
+             "loop": (sum(m.steps for m in models.values()) * _COST["perception_step_s"]
+                      + loop) / 3600,
              "marl": sum(r.steps / 1000 * _COST["marl_kilostep_s"][r.env] for r in marl) / 3600,
              "datasets": record * _COST["record_sample_s"] / 3600}
     return {"runs": {"perception": len(perception), "marl": len(marl)},

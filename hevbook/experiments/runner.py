@@ -27,7 +27,7 @@ import sys
 import time
 from datetime import datetime, timezone
 
-from .grid import MarlRun, PerceptionRun, find_run, grid
+from .grid import LoopRun, MarlRun, PerceptionRun, find_run, grid
 
 #: a result file's schema version (bump when its fields change meaning).
 RESULT_VERSION = 1
@@ -142,11 +142,22 @@ def ensure_dataset(spec, work_dir: str, progress: bool = False) -> str:
     return path
 
 
-def _header(run, command: str | None) -> dict:
-    from ..bench import source_commit
+_STARTED_AT_COMMIT: dict = {}
 
+
+def _started_commit() -> str | None:
+    """The commit of the code this process imported (read once, when a run starts: editing the
+    checkout while a run trains does not change what it records)."""
+    if "commit" not in _STARTED_AT_COMMIT:
+        from ..bench import source_commit
+
+        _STARTED_AT_COMMIT["commit"] = source_commit()
+    return _STARTED_AT_COMMIT["commit"]
+
+
+def _header(run, command: str | None) -> dict:
     return {"version": RESULT_VERSION, "id": run.id, "kind": run.kind, "profile": run.profile,
-            "run": _plain(run.to_dict()), "commit": source_commit(), "command": command,
+            "run": _plain(run.to_dict()), "commit": _started_commit(), "command": command,
             "host": {"machine": platform.machine(), "cpus": os.cpu_count(),
                      "python": platform.python_version()},
             "finished": datetime.now(timezone.utc).isoformat(timespec="seconds")}
@@ -184,6 +195,7 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
                               load_model, train_perception)
     from ..perception.train import METRICS_NAME, evaluate
 
+    _started_commit()
     done = read_result(results_dir, run)
     if done is not None:
         return done
@@ -194,11 +206,12 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
         data=data, target=run.target, out=out, steps=run.steps, batch_size=run.batch_size,
         seed=run.seed, threads=threads, checkpoint_every=100,
         model=HEVCVTConfig(backbone=run.backbone))
-    if not os.path.isfile(os.path.join(out, METRICS_NAME)):
-        resume = os.path.isfile(os.path.join(out, "config.json"))
-        result = train_perception(config, resume=resume, progress=progress)
-        if not result["complete"]:
-            raise RuntimeError(f"{run.id}: training stopped at step {result['step']}")
+    with _file_lock(out + ".lock"):  # closed-loop runs share one model: one trains it
+        if not os.path.isfile(os.path.join(out, METRICS_NAME)):
+            resume = os.path.isfile(os.path.join(out, "config.json"))
+            result = train_perception(config, resume=resume, progress=progress)
+            if not result["complete"]:
+                raise RuntimeError(f"{run.id}: training stopped at step {result['step']}")
     with open(os.path.join(out, METRICS_NAME)) as f:
         trained = json.load(f)
     threads_before = torch.get_num_threads()
@@ -263,12 +276,9 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
     Returns:
         The stored result.
     """
-    import hevbook
-
-    from ..marl.evaluate import EVAL_SEED, evaluate_policy_factory, load_team
-    from ..marl.plots import read_log
     from ..marl.poca import CHECKPOINT, POCAConfig, train_poca
 
+    _started_commit()
     done = read_result(results_dir, run)
     if done is not None:
         return done
@@ -276,17 +286,29 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
     config = POCAConfig(env=run.env, frame=run.frame, preset=run.preset,
                         env_options=run.env_options(), seed=run.seed, threads=threads,
                         **dict(run.settings))
-    resume = os.path.isfile(os.path.join(out, CHECKPOINT))
-    if resume or not os.path.isdir(out):
-        pass
-    elif os.listdir(out):  # a run that stopped before its first checkpoint: start it again
-        import shutil
+    with _file_lock(out + ".lock"):  # a closed-loop run may ask for the same team
+        done = read_result(results_dir, run)
+        if done is not None:
+            return done
+        resume = os.path.isfile(os.path.join(out, CHECKPOINT))
+        if not resume and os.path.isdir(out) and os.listdir(out):
+            import shutil  # a run that stopped before its first checkpoint: start it again
 
-        shutil.rmtree(out)
-    row = train_poca(config, run.steps, out, resume=resume, progress=progress,
-                     checkpoint_every=10)
-    if row.get("agent_steps", 0) < run.steps:
-        raise RuntimeError(f"{run.id}: training stopped at {row.get('agent_steps')} agent steps")
+            shutil.rmtree(out)
+        row = train_poca(config, run.steps, out, resume=resume, progress=progress,
+                         checkpoint_every=10)
+        if row.get("agent_steps", 0) < run.steps:
+            raise RuntimeError(f"{run.id}: training stopped at {row.get('agent_steps')} "
+                               f"agent steps")
+        return _evaluate_marl(run, out, row, results_dir, threads, command)
+
+
+def _evaluate_marl(run, out, row, results_dir, threads, command):
+    import hevbook
+
+    from ..marl.evaluate import EVAL_SEED, evaluate_policy_factory, load_team
+    from ..marl.plots import read_log
+
     make, spec = load_team(out)
     env = hevbook.make_env(run.env, frame=run.frame, preset=run.preset, **run.env_options())
     t0 = time.perf_counter()
@@ -305,13 +327,81 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
     return _plain(result)
 
 
+def loop_models_dir(results_dir: str) -> str:
+    """Where the results of the closed-loop grid's perception models go (apart from Table 2's).
+
+    Args:
+        results_dir: the results directory.
+    """
+    return os.path.join(results_dir, "loop-models")
+
+
+def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1,
+                 progress: bool = False, command: str | None = None) -> dict:
+    """Train what a closed-loop run needs (its team, its model; each only once), then play the
+    same evaluation episodes with ground-truth grids, with HEV-CVT's predicted map and with the
+    predicted channels left empty (:func:`hevbook.perception.closed_loop.evaluate_closed_loop`).
+
+    Args:
+        run: the :class:`~hevbook.experiments.grid.LoopRun`.
+        work_dir: the work directory (the team's and the model's runs live there).
+        results_dir: the results directory.
+        threads: torch threads.
+        progress: show progress bars.
+        command: the command line to record in the result.
+
+    Returns:
+        The stored result.
+    """
+    import hevbook
+    import torch
+
+    from ..data import open_dataset
+    from ..marl.evaluate import EVAL_SEED, load_team
+    from ..perception import load_model
+    from ..perception.closed_loop import evaluate_closed_loop
+
+    _started_commit()
+    done = read_result(results_dir, run)
+    if done is not None:
+        return done
+    team_result = execute_marl(run.team, work_dir, results_dir, threads=threads,
+                               progress=progress)
+    model_result = execute_perception(run.perception, work_dir, loop_models_dir(results_dir),
+                                      threads=threads, progress=progress)
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        make, _ = load_team(os.path.join(work_dir, run.team.id))
+        model = load_model(os.path.join(work_dir, run.perception.id))
+        data = os.path.join(work_dir, "data", run.perception.dataset.name)
+        classes = open_dataset(data).manifest["classes"]
+        env = hevbook.make_env(run.team.env, frame="world", preset=run.team.preset,
+                               **run.team.env_options())
+        t0 = time.perf_counter()
+        played = evaluate_closed_loop(env, make, model, classes, run.perception.dataset.image_size,
+                                      run.episodes, EVAL_SEED, progress=progress)
+        eval_seconds = time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(threads_before)
+    result = dict(_header(run, command), limit=env.max_steps, eval_seed=EVAL_SEED,
+                  variants={v: {"summary": r["summary"], "episodes": r["episodes"],
+                                **({"map_iou": r["map_iou"]} if "map_iou" in r else {})}
+                            for v, r in played.items()},
+                  model={"id": run.perception.id, "validation": model_result["validation"]},
+                  team={"id": run.team.id, "summary": team_result["summary"]},
+                  eval_seconds=eval_seconds)
+    _write_json(result_path(results_dir, run), result)
+    return _plain(result)
+
+
 def execute(kind: str, profile: str, run_id: str, work_dir: str | None = None,
             results_dir: str | None = None, threads: int = 1, progress: bool = False,
             command: str | None = None) -> dict:
     """Run one run of a grid to the end (see the module docstring) and return its result.
 
     Args:
-        kind: ``"perception"`` or ``"marl"``.
+        kind: ``"perception"``, ``"marl"`` or ``"loop"``.
         profile: the grid's profile.
         run_id: the run's id.
         work_dir: the work directory (default :func:`default_work_dir`).
@@ -329,7 +419,7 @@ def execute(kind: str, profile: str, run_id: str, work_dir: str | None = None,
     run = find_run(kind, profile, run_id)
     work_dir = work_dir or default_work_dir(profile)
     results_dir = results_dir or default_results_dir(profile)
-    fn = execute_perception if kind == "perception" else execute_marl
+    fn = {"perception": execute_perception, "marl": execute_marl, "loop": execute_loop}[kind]
     return fn(run, work_dir, results_dir, threads=threads, progress=progress, command=command)
 
 
@@ -366,7 +456,7 @@ def run_grid(kind: str, profile: str, jobs: int = 1, only: str | None = None,
     checkpoint; running the same command again resumes.
 
     Args:
-        kind: ``"perception"`` or ``"marl"``.
+        kind: ``"perception"``, ``"marl"`` or ``"loop"``.
         profile: the grid's profile.
         jobs: runs at once.
         only: a glob on run ids, or ``None`` for all.

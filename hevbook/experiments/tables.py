@@ -48,7 +48,7 @@ def load_results(results_dir: str, kind: str) -> list[dict]:
 
     Args:
         results_dir: the results directory.
-        kind: ``"perception"`` or ``"marl"``.
+        kind: ``"perception"``, ``"marl"`` or ``"loop"``.
 
     Returns:
         The result dicts.
@@ -56,8 +56,8 @@ def load_results(results_dir: str, kind: str) -> list[dict]:
     Raises:
         ValueError: an unknown kind.
     """
-    if kind not in ("perception", "marl"):
-        raise ValueError(f"unknown experiment {kind!r}; allowed: ['perception', 'marl']")
+    if kind not in ("perception", "marl", "loop"):
+        raise ValueError(f"unknown experiment {kind!r}; allowed: ['perception', 'marl', 'loop']")
     root = os.path.join(results_dir, kind)
     out = []
     for dirpath, _, files in os.walk(root):
@@ -243,6 +243,68 @@ def marl_table(results: list[dict]) -> dict:
     return {"rows": rows, "claim": _overall(claim), "runs": len(results)}
 
 
+def loop_table(results: list[dict]) -> dict:
+    """The closed loop from loop results: per env, each variant's success rate and episode
+    length across team seeds, the cost of acting on the predicted map (predicted minus
+    ground-truth length, per seed), and the IoU of the maps the teams acted on.
+
+    Args:
+        results: loop results (:func:`load_results`).
+
+    Returns:
+        ``{"rows": {cell: {"env", "preset", "limit", "variants": {variant: {"success",
+        "length"}}, "length_cost", "map_iou", "model"}}, "runs": n}``.
+    """
+    rows: dict[str, dict] = {}
+    for r in results:
+        team = r["run"]["team"]
+        cell = team["env"] + ("-fixed" if team["arena"] == "fixed" and
+                              team["env"] != "planar_construction" else "")
+        rows.setdefault(cell, {"env": team["env"], "preset": team["preset"],
+                               "limit": r["limit"], "_runs": []})["_runs"].append(r)
+    for row in rows.values():
+        runs = row.pop("_runs")
+        variants = sorted({v for r in runs for v in r["variants"]},
+                          key=["ground_truth", "predicted", "blind"].index)
+        row["seeds"] = sorted(r["run"]["team"]["seed"] for r in runs)
+        row["variants"] = {v: {"success": interval([r["variants"][v]["summary"]["success_rate"]
+                                                    for r in runs]),
+                               "length": interval([r["variants"][v]["summary"]["length_mean"]
+                                                   for r in runs])}
+                           for v in variants}
+        if {"ground_truth", "predicted"} <= set(variants):
+            row["length_cost"] = interval([r["variants"]["predicted"]["summary"]["length_mean"]
+                                           - r["variants"]["ground_truth"]["summary"]
+                                           ["length_mean"] for r in runs])
+        keys = sorted({k for r in runs for k in r["variants"].get("predicted", {})
+                       .get("map_iou", {})})
+        row["map_iou"] = {k: interval([r["variants"]["predicted"]["map_iou"][k] for r in runs])
+                          for k in keys}
+        row["model"] = runs[0]["model"]
+    return {"rows": rows, "runs": len(results)}
+
+
+def loop_markdown(table: dict) -> str:
+    """The closed loop as Markdown: each variant's success and length per env.
+
+    Args:
+        table: from :func:`loop_table`.
+    """
+    lines = ["| env (preset) | team input | success | length (timeouts at the limit) |",
+             "|---" * 4 + "|"]
+    for name, row in table["rows"].items():
+        for variant, cell in row["variants"].items():
+            lines.append(f"| {name} ({row['preset']}) | {variant.replace('_', ' ')} | "
+                         f"{_fmt(cell['success'], 1, 2)} | {_fmt(cell['length'])} |")
+    lines.append("")
+    for name, row in table["rows"].items():
+        cost = row.get("length_cost")
+        iou = row["map_iou"].get("iou@0.4")
+        lines.append(f"* {name}: the predicted map costs {_fmt(cost)} decisions an episode; "
+                     f"the maps the teams acted on scored IoU {_fmt(iou, 100)} % at 0.4")
+    return "\n".join(lines) + "\n"
+
+
 def _fmt(iv: dict | None, scale: float = 1.0, digits: int = 1) -> str:
     if iv is None:
         return "-"
@@ -313,11 +375,12 @@ def marl_markdown(table: dict) -> str:
 
 def write_summary(results_dir: str, kind: str) -> dict:
     """Summarise a results directory's runs of one kind into ``table2.json`` / ``table2.md``
-    (perception) or ``table3.json`` / ``table3.md`` (marl) beside them.
+    (perception), ``table3.json`` / ``table3.md`` (marl) or ``loop.json`` / ``loop.md`` beside
+    them.
 
     Args:
         results_dir: the results directory.
-        kind: ``"perception"`` or ``"marl"``.
+        kind: ``"perception"``, ``"marl"`` or ``"loop"``.
 
     Returns:
         The table.
@@ -327,8 +390,10 @@ def write_summary(results_dir: str, kind: str) -> dict:
     results = load_results(results_dir, kind)
     if kind == "perception":
         table, md, stem = perception_table(results), perception_markdown, "table2"
-    else:
+    elif kind == "marl":
         table, md, stem = marl_table(results), marl_markdown, "table3"
+    else:
+        table, md, stem = loop_table(results), loop_markdown, "loop"
     _write_json(os.path.join(results_dir, stem + ".json"), table)
     from ..data.format import write_atomic
 
