@@ -102,3 +102,15 @@ def test_curve_band_lines_up_runs_of_different_lengths(tmp_path):
                         "delivered": np.array([0.0, 1.0])}], "delivered")
     plot_learning_curves({"x": [a, b]})
     plot_intervals({"x": [0.1, 0.2, 0.3]})
+
+
+def test_evaluation_summaries_give_the_paper_style_length_in_the_papers_unit():
+    from hevbook.marl.evaluate import summarize_episodes
+
+    episodes = {"length": [10, 20, 100], "success": [True, True, False], "return": [1, 1, 0],
+                "delivered": [1, 1, 0]}
+    s = summarize_episodes(episodes, limit=100)
+    assert s["paper_mean"] == pytest.approx(15.0)  # decisions, successes only
+    # the paper counts physics steps / 10: a decision is 5 physics steps, so half a unit
+    assert s["paper_unit_mean"] == pytest.approx(7.5)
+    assert s["length_mean"] == pytest.approx(130 / 3)

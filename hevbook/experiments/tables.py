@@ -21,6 +21,7 @@ import os
 
 import numpy as np
 
+from ..marl.evaluate import PAPER_UNIT
 from ..marl.stats import probability_of_improvement, stratified_bootstrap_ci
 from .grid import FRAMES
 
@@ -225,6 +226,10 @@ def marl_table(results: list[dict]) -> dict:
                 "length": interval([r["summary"]["length_mean"] for r in runs]),
                 "paper_style": {"mean": float(np.mean(lengths)) if lengths else None,
                                 "sd": float(np.std(lengths)) if lengths else None,
+                                "paper_unit_mean": (float(np.mean(lengths)) / PAPER_UNIT
+                                                    if lengths else None),
+                                "paper_unit_sd": (float(np.std(lengths)) / PAPER_UNIT
+                                                  if lengths else None),
                                 "episodes": len(lengths),
                                 "of": sum(len(r["episodes"]["length"]) for r in runs)},
                 "train_minutes": float(np.mean([r["train"]["seconds"] or 0 for r in runs]) / 60),
@@ -353,12 +358,14 @@ def marl_markdown(table: dict) -> str:
     Args:
         table: from :func:`marl_table`.
     """
-    lines = ["| env (preset, arena) | frame | success | length (timeouts at the limit) | "
-             "paper-style mean +- sd | paper | P(world shorter) |", "|---" * 7 + "|"]
+    lines = ["| env (preset, arena) | frame | success | length, decisions (timeouts at the "
+             "limit) | paper-style mean +- sd, in the paper's unit | paper (full task) | "
+             "P(world shorter) |", "|---" * 7 + "|"]
     for name, row in table["rows"].items():
         for frame, cell in row["cells"].items():
             ps = cell["paper_style"]
-            style = (f"{ps['mean']:.1f} +- {ps['sd']:.1f} ({ps['episodes']}/{ps['of']})"
+            style = (f"{ps['paper_unit_mean']:.1f} +- {ps['paper_unit_sd']:.1f} "
+                     f"({ps['episodes']}/{ps['of']})"
                      if ps["mean"] is not None else f"- (0/{ps['of']})")
             paper = (f"{row['paper'][frame][0]:.1f} +- {row['paper'][frame][1]:.1f}"
                      if row["paper"] else "-")

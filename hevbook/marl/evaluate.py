@@ -29,7 +29,8 @@ from .stats import episode_summary, probability_of_improvement, stratified_boots
 
 #: the first evaluation seed of ``hevbook evaluate``.
 EVAL_SEED = 1_000_000
-#: the paper's unit of episode length is physics steps / 10; a decision is SUBSTEPS steps.
+#: decisions per unit of the paper's episode length: its unit is physics steps / 10 and a
+#: decision is SUBSTEPS physics steps, so 10 / SUBSTEPS = 2 decisions make one unit.
 PAPER_UNIT = 10 / SUBSTEPS
 
 
@@ -94,7 +95,7 @@ def summarize_episodes(episodes: dict, limit: int) -> dict:
         mean ``return`` and ``delivered``.
     """
     summary = episode_summary(episodes["length"], episodes["success"], limit)
-    paper = episode_summary(episodes["length"], episodes["success"], limit, unit=1 / PAPER_UNIT)
+    paper = episode_summary(episodes["length"], episodes["success"], limit, unit=PAPER_UNIT)
     summary["paper_unit_mean"], summary["paper_unit_sd"] = paper["paper_mean"], paper["paper_sd"]
     summary["return"] = float(np.mean(episodes["return"]))
     summary["delivered"] = float(np.mean(episodes["delivered"]))
