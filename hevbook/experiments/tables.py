@@ -39,6 +39,7 @@ PAPER_TABLE3 = {"push_block": {"world": (100.1, 40.6), "ego": (137.9, 53.5),
 #: classes that stand still in every scene of an env (the map prior gets them right).
 STATIC_CLASSES = {"goal"}
 
+#: the three verdicts a comparison can reach.
 VERDICTS = ("reproduced", "not reproduced", "inconclusive")
 #: fewest seeds of a cell for a verdict.
 MIN_SEEDS = 3
