@@ -293,10 +293,14 @@ def _cmd_experiment(args) -> int:
               + f" CPU-hours ({cost['total_cpu_hours']:.1f} in all, one thread a run)")
         return 0
     if args.list:
-        for run in experiments.grid(args.kind, profile, args.only):
-            done = experiments.read_result(results, run) is not None
-            print(" ".join(experiments.run_command(run, args.work, args.results, args.threads))
-                  + ("  # done" if done else ""))
+        try:
+            for run in experiments.grid(args.kind, profile, args.only):
+                done = experiments.read_result(results, run) is not None
+                print(" ".join(experiments.run_command(run, args.work, args.results,
+                                                       args.threads))
+                      + ("  # done" if done else ""), flush=True)
+        except BrokenPipeError:  # the list piped into head, say
+            sys.stdout = None
         return 0
     if args.run:
         signal.signal(signal.SIGTERM, _raise_interrupt)  # a killed run checkpoints
