@@ -190,13 +190,15 @@ class LoopRun:
 #: perception seeds, MARL seeds, evaluation episodes.
 _SCALE = {
     "ci": dict(image=(120, 56), episodes=2, decisions=12, steps=4, backbone="cnn",
-               perception_seeds=(0,), marl_seeds=(0, 1), eval_episodes=2, loop_episodes=2),
+               perception_seeds=(0,), marl_seeds=(0, 1), eval_episodes=2, loop_episodes=2,
+               loop_dataset_episodes=2),
     "book": dict(image=(120, 56), episodes=250, decisions=80, steps=3000, backbone="cnn",
                  perception_seeds=(0, 1, 2), marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100,
-                 loop_episodes=50),
+                 loop_episodes=50, loop_dataset_episodes=1500),
     "paper": dict(image=(480, 224), episodes=2000, decisions=80, steps=100_000,
                   backbone="efficientnet-b4", perception_seeds=(0, 1, 2),
-                  marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100, loop_episodes=100),
+                  marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100, loop_episodes=100,
+                  loop_dataset_episodes=2000),
 }
 
 #: per profile and env: ``(preset, agent steps)`` of the MARL grid. The book presets are small
@@ -334,8 +336,11 @@ def loop_grid(profile: str) -> list[LoopRun]:
         preset, _ = MARL_TASKS[profile][env]
         options = _preset_options(env, preset)
         name = f"{env}-{preset}" if preset else f"{env}-task"
+        # the scripted team finishes a preset's episodes early (Push Block tiny: about 12
+        # decisions), so the closed-loop datasets hold more episodes for about as many scenes
         dataset = DatasetSpec(name, env, {k: v for k, v in options.items() if k != "max_steps"},
-                              s["episodes"], int(options.get("max_steps", s["decisions"])),
+                              s["loop_dataset_episodes"],
+                              int(options.get("max_steps", s["decisions"])),
                               _DATASET_SEEDS["loop"] + 1000 * ENV_ORDER.index(env),
                               tuple(s["image"]))
         model = PerceptionRun(profile, dataset, "world", 0, s["steps"], backbone=s["backbone"])
