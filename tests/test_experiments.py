@@ -51,6 +51,20 @@ def test_the_grids_hold_the_settings_the_tables_need():
     assert experiments.grid_cost("book")["total_cpu_hours"] <= 20.0
 
 
+@pytest.mark.parametrize("profile", ["ci", "book", "paper"])
+def test_every_run_of_every_grid_makes_its_env(profile):
+    import hevbook
+
+    for run in experiments.grid("marl", profile):
+        env = hevbook.make_env(run.env, frame=run.frame, preset=run.preset, **run.env_options())
+        assert env.frame == run.frame
+    specs = list(experiments.datasets(profile).values()) + [
+        r.perception.dataset for r in experiments.grid("loop", profile)]
+    for spec in specs:
+        env = hevbook.make_env(spec.env, **spec.record_options())
+        assert env.max_steps == spec.max_steps
+
+
 def test_bad_grid_requests_say_what_is_allowed():
     with pytest.raises(ValueError, match=r"unknown experiment 'rl'; allowed: \['perception', "
                                          r"'marl', 'loop'\]"):

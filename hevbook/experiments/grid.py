@@ -114,7 +114,8 @@ class MarlRun:
         seed: the run's seed.
         steps: agent steps of training.
         preset: the env preset trained and evaluated on (``None``: the paper's task).
-        arena: ``"rotated"`` (the env's default, a random goal side) or ``"fixed"``.
+        arena: ``"rotated"`` (the env's default, a random goal side), ``"fixed"``, or
+            ``"none"`` for an env without the option (Planar Construction's stadium).
         eval_episodes: evaluation episodes (seeds from ``hevbook.marl.evaluate.EVAL_SEED``).
         settings: :class:`~hevbook.marl.poca.POCAConfig` fields that differ from the stock
             values, as ``(name, value)`` pairs (:data:`MARL_SETTINGS`).
@@ -191,14 +192,18 @@ class LoopRun:
 _SCALE = {
     "ci": dict(image=(120, 56), episodes=2, decisions=12, steps=4, backbone="cnn",
                perception_seeds=(0,), marl_seeds=(0, 1), eval_episodes=2, loop_episodes=2,
-               loop_dataset_episodes=2),
+               loop_dataset_episodes={"push_block": 2, "dungeon_escape": 2,
+                                      "planar_construction": 2}),
     "book": dict(image=(120, 56), episodes=250, decisions=80, steps=3000, backbone="cnn",
                  perception_seeds=(0, 1, 2), marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100,
-                 loop_episodes=50, loop_dataset_episodes=1500),
+                 loop_episodes=50,
+                 loop_dataset_episodes={"push_block": 1500, "dungeon_escape": 250,
+                                        "planar_construction": 250}),
     "paper": dict(image=(480, 224), episodes=2000, decisions=80, steps=100_000,
                   backbone="efficientnet-b4", perception_seeds=(0, 1, 2),
                   marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100, loop_episodes=100,
-                  loop_dataset_episodes=2000),
+                  loop_dataset_episodes={"push_block": 2000, "dungeon_escape": 2000,
+                                         "planar_construction": 2000}),
 }
 
 #: per profile and env: ``(preset, agent steps)`` of the MARL grid. The book presets are small
@@ -306,7 +311,7 @@ def marl_grid(profile: str) -> list[MarlRun]:
             if env == "push_block":
                 cells.append(("world", "fixed"))
             if env == "planar_construction":  # a stadium: nothing to rotate
-                cells = [(frame, "fixed") for frame in FRAMES]
+                cells = [(frame, "none") for frame in FRAMES]
             for frame, arena in cells:
                 runs.append(MarlRun(profile, env, frame, seed, steps, preset, arena,
                                     s["eval_episodes"], MARL_SETTINGS[profile]))
@@ -336,17 +341,17 @@ def loop_grid(profile: str) -> list[LoopRun]:
         preset, _ = MARL_TASKS[profile][env]
         options = _preset_options(env, preset)
         name = f"{env}-{preset}" if preset else f"{env}-task"
-        # the scripted team finishes a preset's episodes early (Push Block tiny: about 12
-        # decisions), so the closed-loop datasets hold more episodes for about as many scenes
+        # episodes are cut at the preset's limit or the grid's decisions, whichever is shorter;
+        # the scripted team ends Push Block tiny episodes early (about 12 decisions), so that
+        # dataset holds more episodes for about as many scenes as the others
         dataset = DatasetSpec(name, env, {k: v for k, v in options.items() if k != "max_steps"},
-                              s["loop_dataset_episodes"],
-                              int(options.get("max_steps", s["decisions"])),
+                              s["loop_dataset_episodes"][env],
+                              min(int(options.get("max_steps", s["decisions"])), s["decisions"]),
                               _DATASET_SEEDS["loop"] + 1000 * ENV_ORDER.index(env),
                               tuple(s["image"]))
         model = PerceptionRun(profile, dataset, "world", 0, s["steps"], backbone=s["backbone"])
         for team in marl_grid(profile):
-            if team.env == env and team.frame == "world" and (
-                    team.arena == "rotated" or env == "planar_construction"):
+            if team.env == env and team.frame == "world" and team.arena != "fixed":
                 runs.append(LoopRun(profile, team, model, s["loop_episodes"]))
     return runs
 
@@ -403,7 +408,9 @@ def find_run(kind: str, profile: str, run_id: str):
 #: run beside one other run: seconds per perception step (batch 8, CNN, 120 x 56), per closed-loop
 #: decision (rendering and one HEV-CVT inference; an estimate), per 1,000
 #: MARL agent steps of each env (Push Block ``tiny`` 1,400 agent steps/s, Planar Construction
-#: ``stage0`` 750; Dungeon Escape not yet measured, taken as Push Block's), per recorded sample.
+#: ``stage0`` 750; Dungeon Escape not yet measured, taken as Push Block's), per recorded sample
+#: (Planar Construction, six cameras: 0.015 s beside two other jobs; Push Block tiny 0.0034).
+#: Recording and closed-loop costs count every episode to its limit: an upper bound.
 _COST = {"perception_step_s": 0.29, "record_sample_s": 0.01, "loop_decision_s": 0.02,
          "marl_kilostep_s": {"push_block": 0.71, "dungeon_escape": 0.71,
                              "planar_construction": 1.33}}

@@ -240,8 +240,7 @@ def marl_table(results: list[dict]) -> dict:
         length = {f: c["length"] for f, c in cells.items()}
         others = [length.get(f) for f in FRAMES if f != "world"]
         row["verdict"] = (compare(length.get("world"), others, higher_is_better=False)
-                          if row["arena"] == "rotated" or row["env"] == "planar_construction"
-                          else None)
+                          if row["arena"] != "fixed" else None)
         row["p_world_better"] = {f: _p_improvement(length.get("world"), length.get(f), False)
                                  for f in FRAMES if f != "world"}
         row["paper"] = PAPER_TABLE3.get(row["env"])
@@ -264,8 +263,7 @@ def loop_table(results: list[dict]) -> dict:
     rows: dict[str, dict] = {}
     for r in results:
         team = r["run"]["team"]
-        cell = team["env"] + ("-fixed" if team["arena"] == "fixed" and
-                              team["env"] != "planar_construction" else "")
+        cell = team["env"] + ("-fixed" if team["arena"] == "fixed" else "")
         rows.setdefault(cell, {"env": team["env"], "preset": team["preset"],
                                "limit": r["limit"], "_runs": []})["_runs"].append(r)
     for row in rows.values():
