@@ -10,6 +10,7 @@ chapters:
   - file: book/04_learning_to_cooperate
   - file: book/05_perception
   - file: book/06_reproducing_the_tables
+  - file: book/07_closing_the_loop
   - file: book/benchmarks
   # API reference: generated from the package's docstrings (book/api).
   - file: book/api/index

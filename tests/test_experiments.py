@@ -201,12 +201,12 @@ def test_a_closed_loop_run_trains_its_team_and_model_once_and_plays_three_varian
 
 
 def test_the_command_lists_runs_estimates_and_refuses_bad_input(tmp_path, capsys):
-    assert main(["experiment", "marl", "--profile", "book", "--list",
+    assert main(["experiment", "marl", "--profile", "book", "--list", "--results", str(tmp_path),
                  "--only", "marl/push_block/world/*"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == ("hevbook experiment marl --profile book --run "
-                        "marl/push_block/world/seed0")
-    assert len(lines) == 5
+                        f"marl/push_block/world/seed0 --results {tmp_path}")
+    assert len(lines) == 5 and not any("# done" in line for line in lines)
     assert main(["experiment", "perception", "--profile", "book", "--cost"]) == 0
     assert "CPU-hours" in capsys.readouterr().out
     assert main(["experiment", "marl", "--profile", "ci", "--run", "marl/nope"]) == 2
