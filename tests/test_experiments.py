@@ -29,7 +29,7 @@ def test_grids_list_every_cell_once_push_block_first_seed_by_seed(profile):
             frames = {r.target if kind == "perception" else r.frame for r in runs if r.env == env}
             assert frames == set(experiments.FRAMES)
     if profile != "ci":  # enough seeds for an interval
-        assert min(len({r.seed for r in experiments.grid("marl", profile)}), 99) >= 5
+        assert len({r.seed for r in experiments.grid("marl", profile)}) >= 5
         assert len({r.seed for r in experiments.grid("perception", profile)}) >= 3
 
 

@@ -208,8 +208,8 @@ _SCALE = {
 
 #: per profile and env: ``(preset, agent steps)`` of the MARL grid. The book presets are small
 #: versions of each task (see each env's ``PRESETS``): Push Block ``tiny`` (one block a unit
-#: from the goal, 50 decisions) is learnt within the budget (a success rate of 0.15 to 0.35
-#: after 400 k agent steps, world frame); Planar Construction ``stage0`` (1,000 decisions) was
+#: from the goal, 50 decisions) is learnt within the budget (world frame, seed 0: a success
+#: rate of 0.40 after 400 k agent steps with the minibatch below, 0.40 to 0.46 after 1 M); Planar Construction ``stage0`` (1,000 decisions) was
 #: not (0.05 after 400 k), so its 300-decision ``small`` is used; the Dungeon Escape preset has
 #: not been probed yet. The paper trains the full tasks for ML-Agents' stock step counts
 #: (REFERENCE.md section 9).

@@ -164,7 +164,10 @@ class ClosedLoopTeam:
         #: the thresholded map of the last decision (``None`` when blind).
         self.last_map = None
 
-    def _images(self):
+    def camera_images(self):
+        """The live agents' camera images of the current scene as the model takes them:
+        ``(1, cameras, 3, H, W)`` float in [0, 1] and ``(1, cameras)`` validity (removed
+        agents' cameras are blank and invalid)."""
         env = self.env
         n = env.n_agents * self.cpa
         images = np.zeros((n, self.height, self.width, 3), dtype=np.uint8)
@@ -178,7 +181,7 @@ class ClosedLoopTeam:
 
     def predict_map(self) -> np.ndarray:
         """The thresholded map of the current scene, ``(classes, H, W)`` uint8."""
-        images, valid = self._images()
+        images, valid = self.camera_images()
         with torch.no_grad():
             p = torch.sigmoid(self.model(images, self.intrinsics, self.rotations, valid))[0]
         return (p.numpy() > self.threshold).astype(np.uint8)
