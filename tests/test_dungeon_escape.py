@@ -213,6 +213,53 @@ def test_key_pickup_and_door_escape():
     assert env.agents == []
 
 
+def test_shaping_pays_each_stage_and_ends_at_its_weight():
+    """The scripted escape of the test above, with the progress reward: each stage raises the
+    potential by a third of ``shaping``, and the escape pays 1 and the rest of it."""
+    env = make(shaping=0.5)
+    env.reset(seed=3)
+    assert 0.0 < env.shaping_potential() < 0.5 / 3  # stage 0
+    sacrifice(env, "agent_0")
+    assert 0.5 / 3 <= env.shaping_potential() <= 2 * 0.5 / 3  # stage 1: the key on the floor
+    key = env.key_position
+    place(env, "agent_1", key + (0.0, 1.2))
+    env._potential = env.shaping_potential()  # the teleport is not the team's progress
+    _, rewards, *_ = step_until(
+        env, "key_picked", drive("agent_1", lambda e: key - e.agent_poses()[1, :2]))
+    assert 2 * 0.5 / 3 <= env.shaping_potential() <= 0.5  # stage 2: carried
+    assert rewards["agent_1"] > 0.0
+    place(env, "agent_1", env.door_center - (0.0, 2.5))
+    env._potential = before = env.shaping_potential()
+    _, rewards, terms, _, _ = step_until(env, "escaped", drive("agent_1", (0, 1)))
+    assert all(terms.values())
+    assert rewards["agent_1"] == pytest.approx(1.0 + 0.5 - before, abs=0.05)
+    assert env.shaping_potential() == 0.5
+    plain = make()
+    plain.reset(seed=3)
+    assert plain.shaping_potential() == 0.0
+
+
+def test_shaped_rewards_of_an_episode_sum_to_the_change_of_the_potential():
+    from hevbook.envs.rollout import RandomPolicy
+
+    env = make_env("dungeon_escape", preset="book")
+    plain = make_env("dungeon_escape", preset="slow_dragon")
+    for seed in range(3):
+        env.reset(seed=seed)
+        plain.reset(seed=seed)
+        first, total, base, steps = env.shaping_potential(), 0.0, 0.0, 0
+        policy, policy_plain = RandomPolicy(seed), RandomPolicy(seed)
+        while env.agents:
+            _, _, _, _, infos = env.step(policy(env, None))
+            total += next(iter(infos.values()))["group_reward"]
+            _, _, _, _, infos = plain.step(policy_plain(plain, None))
+            base += next(iter(infos.values()))["group_reward"]
+            steps += 1
+        # the same episode, only the rewards differ
+        assert not plain.agents and plain.num_steps == steps
+        assert total == pytest.approx(base + env.shaping_potential() - first, abs=1e-9)
+
+
 def test_key_picked_up_against_the_door_escapes_at_once():
     env = make()
     env.reset(seed=12)
@@ -321,6 +368,7 @@ def test_step_limit_truncates():
     ({"n_agents": 2.0}, "n_agents=2.0"), ({"dragon_speed": (3.0, 2.0)}, "(3.0, 2.0)"),
     ({"dragon_speed": (0.0, 5.0)}, "(0.0, 5.0)"), ({"dragon_speed": (1.0, 11.0)}, "(1.0, 11.0)"),
     ({"dragon_speed": 4.0}, "dragon_speed=4.0"), ({"max_steps": 0}, "max_steps=0"),
+    ({"shaping": 1.5}, "shaping=1.5"),
     ({"rotate_arena": "yes"}, "'yes'"), ({"dragon": 1}, "'dragon'"),
 ])
 def test_bad_options_name_the_value(options, shown):

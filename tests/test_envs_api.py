@@ -163,3 +163,20 @@ def test_render_gives_a_top_down_image():
     assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 5  # floor, goal, walls, blocks, agents
     assert hevbook.make_env("push_block").render() is None
+
+
+@pytest.mark.parametrize("env_name", ["push_block", "dungeon_escape", "planar_construction"])
+def test_deliveries_count_the_objects_a_scripted_team_brings_home(env_name):
+    from hevbook.marl.evaluate import baseline_policies, play_episodes
+
+    env = hevbook.make_env(env_name, preset={"push_block": "tiny", "dungeon_escape": "slow_dragon",
+                                             "planar_construction": "small"}[env_name])
+    played = play_episodes(env, baseline_policies(env_name)["heuristic"], [0, 1])
+    assert all(played["success"]), played
+    # Push Block tiny: its one block; Dungeon Escape: the key through the door; Planar
+    # Construction: every puck
+    assert all(d >= 1 for d in played["delivered"]), played
+    env.reset(seed=1)
+    expected = env.n_pucks if env_name == "planar_construction" else 1
+    assert played["delivered"][1] == expected
+    assert env.count_deliveries(["sacrifice", "key_picked", "portal"]) == 0

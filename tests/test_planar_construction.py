@@ -132,6 +132,39 @@ def test_placing_every_puck_terminates_and_the_limit_truncates():
     assert result["success"] == 0.0
 
 
+def test_shaping_pays_puck_progress_and_sums_to_the_change_of_its_potential():
+    env = hevbook.make_env("planar_construction", min_pucks=2, max_pucks=2, shaping=0.5)
+    plain = hevbook.make_env("planar_construction", min_pucks=2, max_pucks=2)
+    env.reset(seed=4)
+    plain.reset(seed=4)
+    assert env.shaping_potential() < 0.0 and plain.shaping_potential() == 0.0
+    target = env.nearest_targets()[0]
+    start = env.puck_positions()[0]
+    gap = np.linalg.norm(start - target) - env.distance_threshold
+    # puck 0 moved 2 u straight towards its target: 0.5 x (12 / 2) x 2 / 10 = 0.6
+    step = 2.0 * (target - start) / np.linalg.norm(target - start)
+    env._pucks[0].position = tuple(start + step)
+    _, rewards, *_ = env.step(_noop(env))
+    progress = 0.5 * 12.0 / 2 * 2.0 / pc.SHAPING_DISTANCE
+    assert rewards["agent_0"] == pytest.approx(progress - 1.0 / env.max_steps, abs=1e-3)
+    # pushed back where it was: the gain is returned
+    env._pucks[0].position = tuple(start)
+    _, rewards, *_ = env.step(_noop(env))
+    assert rewards["agent_0"] == pytest.approx(-progress - 1.0 / env.max_steps, abs=1e-3)
+    # placed: the placement reward and the rest of the puck's potential
+    env._pucks[0].position = tuple(target)
+    _, rewards, _, _, infos = env.step(_noop(env))
+    assert infos["agent_0"]["events"] == ["puck_placed"]
+    rest = 0.5 * 12.0 / 2 * gap / pc.SHAPING_DISTANCE
+    assert rewards["agent_0"] == pytest.approx(6.0 + rest - 1.0 / env.max_steps, abs=1e-3)
+    # the same episodes, only the rewards differ
+    book, small = (hevbook.make_env("planar_construction", preset=p) for p in ("book", "small"))
+    for e in (book, small):
+        e.reset(seed=11)
+    assert np.array_equal(book.puck_positions(), small.puck_positions())
+    assert book.shaping == 0.5 and small.shaping == 0.0
+
+
 def test_there_is_no_arena_rotation_option():
     with pytest.raises(ValueError, match=r"unknown option 'rotate_arena' for "
                                          r"planar_construction; allowed: \["):
@@ -145,6 +178,7 @@ def test_there_is_no_arena_rotation_option():
     ({"n_agents": 9}, r"n_agents=9 .*allowed: an integer in \[1, 8\]"),
     ({"randomize_colors": "yes"}, r"randomize_colors='yes' .*allowed: True or False"),
     ({"max_steps": 0}, r"max_steps=0 .*allowed: an integer in \[1, 100000\]"),
+    ({"shaping": -0.1}, r"shaping=-0.1 .*allowed: a number in \[0.0, 1.0\]"),
     ({"min_pucks": 5, "max_pucks": 3}, r"min_pucks=5 is larger than max_pucks=3"),
     ({"randomize_colors": True, "color_hues": (300, 400)}, r"color_hues=\(300, 400\) .*allowed: "
      r"None or a pair \(lo, hi\) of hues in degrees with 0 <= lo < hi <= 360"),

@@ -154,6 +154,9 @@ class ArenaEnv(ParallelEnv):
     """
 
     NAME = "arena"
+    #: event names (``infos[agent]["events"]``) that count as one object delivered: a block in
+    #: the goal, a puck placed, the key through the door; see :meth:`count_deliveries`.
+    DELIVERY_EVENTS: tuple[str, ...] = ()
     OPTIONS: dict[str, Option] = {}
     PRESETS: dict[str, dict] = {}
     KINDS: tuple[str, ...] = ()
@@ -444,6 +447,18 @@ class ArenaEnv(ParallelEnv):
         """Hook before the physics of a decision (the dragon's walk)."""
 
     # -- observations -----------------------------------------------------------------------
+    @classmethod
+    def count_deliveries(cls, events) -> int:
+        """How many of ``events`` (event names of one or more steps) delivered an object.
+
+        Args:
+            events: an iterable of event names.
+
+        Returns:
+            The number of them in ``DELIVERY_EVENTS``.
+        """
+        return sum(e in cls.DELIVERY_EVENTS for e in events)
+
     def agent_poses(self) -> np.ndarray:
         """``(n_agents, 3)`` pose ``(x, y, heading)`` of every agent (last pose if removed)."""
         if self.num_steps == getattr(self, "_poses_step", None) and \

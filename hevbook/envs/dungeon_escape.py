@@ -29,6 +29,14 @@ turned by a random multiple of 90 degrees each reset, so the door is on a random
 
 **Rewards.** +1 group reward when the key carrier touches the door. Nothing else is rewarded
 or penalised (no time penalty, REFERENCE.md section 4). Every agent's reward is the group reward.
+With ``shaping`` s > 0 (design; 0, the paper's reward, by default) each decision also pays the
+change of a potential that counts the team's progress through the task's three stages: in stage
+k (0: the dragon is out, 1: the key lies on the floor, 2: it is carried) it is
+``s (k + 1 - g / 25) / 3``, with g the distance (at most 25, the arena's side) from the nearest
+agent to the dragon, from the nearest agent to the key, or from the carrier to the door; it is s
+once escaped and 0 once the key is lost. Over an episode these rewards sum to the potential's
+change from start to end, at most s, so they cannot be farmed (potential-based shaping, Ng,
+Harada and Russell 1999).
 
 **Termination and truncation.** The episode terminates with +1 when the carrier touches the door,
 and with 0 when the dragon reaches the portal (its centre within ``DRAGON_PORTAL_REACH`` of the
@@ -53,7 +61,8 @@ agents start near the centre lines, three or more units apart.
 ``"portal"`` (an agent left through it), ``"key_lost"`` (the carrier did), ``"dragon_escaped"``.
 
 **Options** (``make_env`` keywords; defaults are the paper's): see :data:`OPTIONS`.
-Presets: ``slow_dragon``: see :data:`PRESETS`.
+Presets: ``slow_dragon`` and ``book`` (``slow_dragon`` with ``shaping=0.5``): see
+:data:`PRESETS`.
 
 Version history: v0 (hevbook 0.1.0).
 """
@@ -67,7 +76,7 @@ import numpy as np
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import (CT_AGENT, CT_DOOR, CT_DRAGON, CT_KEY, CT_OBSTACLE, CT_PORTAL,
                          PHYSICS_DT, SUBSTEPS, rotated_box, rotation, square_walls)
-from .base import ArenaEnv, Option, camera_options, int_in, is_bool
+from .base import ArenaEnv, Option, camera_options, float_in, int_in, is_bool
 
 ARENA_SIZE = 25.0  # side of the square arena, as Push Block (REFERENCE.md section 4)
 WALL_THICKNESS = 1.0  # design: as Push Block
@@ -97,6 +106,9 @@ SPAWN_HALF = ARENA_SIZE / 4  # spawn square 12.5 x 12.5 around the centre (REFER
 SPAWN_CLEARANCE = 2.5  # half side of the 5 x 5 box that must be clear (REFERENCE.md section 4)
 RL_CELLS = 32
 GT_CELLS = 64
+#: design: with ``shaping``, the distance (the arena's side) over which a stage's progress is
+#: counted (module docstring, **Rewards**)
+SHAPING_DISTANCE = ARENA_SIZE
 GRID_MARGIN = 1.024  # grids cover the arena plus 2.4 %, as Push Block: cells of 0.8 and 0.4
 
 
@@ -115,6 +127,8 @@ OPTIONS = {
     "dragon_speed": Option(DRAGON_SPEED, _speed_range,
                            "range (lo, hi) of the dragon's speed in u/s, U[lo, hi) per reset"),
     "max_steps": Option(600, int_in(1, 100_000), "decisions before truncation"),
+    "shaping": Option(0.0, float_in(0.0, 1.0),
+                      "weight of the potential-based progress reward (0: the paper's)"),
     "rotate_arena": Option(True, is_bool, "turn the layout by a random multiple of 90 degrees "
                                           "at each reset"),
     # two cameras per agent, yawed left and right (REFERENCE.md section 7)
@@ -126,6 +140,10 @@ PRESETS = {
     # A dragon of 1 to 3 u/s never outruns the agents (5 u/s), so a team can learn the
     # sacrifice before it must learn to intercept.
     "slow_dragon": {"dragon_speed": (1.0, 3.0)},
+    # ``slow_dragon`` with the progress reward: a random team escapes in about one episode of
+    # twenty, and MA-POCA on ``slow_dragon`` alone learnt nothing in 440 k agent steps (world
+    # frame, seed 0: a success rate of 0.01); every step towards the stage's object now pays.
+    "book": {"dragon_speed": (1.0, 3.0), "shaping": 0.5},
 }
 
 
@@ -135,6 +153,7 @@ class DungeonEscapeEnv(ArenaEnv):
     OPTIONS = OPTIONS
     PRESETS = PRESETS
     KINDS = ("wall", "door", "portal", "pillar", "tombstone", "key", "dragon", "agent")
+    DELIVERY_EVENTS = ("escaped",)
     _DRAGON_KIND = KINDS.index("dragon")
     _KEY_KIND = KINDS.index("key")
     RL_CHANNELS = (Channel("self"), Channel("allies"), Channel("door", {"door": 1.0}),
@@ -153,6 +172,7 @@ class DungeonEscapeEnv(ArenaEnv):
         self.half = ARENA_SIZE / 2
         self.max_steps = o["max_steps"]
         self.time_penalty_per_step = 0.0
+        self.shaping = float(o["shaping"])
         self.rl_cell_size = ARENA_SIZE * GRID_MARGIN / RL_CELLS
         self.gt_cell_size = ARENA_SIZE * GRID_MARGIN / GT_CELLS
 
@@ -198,6 +218,7 @@ class DungeonEscapeEnv(ArenaEnv):
                                             float(rng.uniform(-np.pi, np.pi)))
             self._bodies[i], self._controls[i] = body, control
             self._agent_of_shape[next(iter(body.shapes))] = i
+        self._potential = self.shaping_potential()
 
     @staticmethod
     def _spawn_points(rng, n, tries=400, restarts=50) -> list[np.ndarray]:
@@ -313,7 +334,38 @@ class DungeonEscapeEnv(ArenaEnv):
                 events.append("dragon_escaped")
         if not self._agent_of_shape:
             terminated = True
+        if self.shaping:
+            potential = self.shaping_potential()
+            reward += potential - self._potential
+            self._potential = potential
         return reward, events, removed, terminated
+
+    def shaping_potential(self) -> float:
+        """The potential of the progress reward (module docstring, **Rewards**): ``shaping``
+        times ``(k + 1 - g / 25) / 3`` in stage k (0: the dragon is out, 1: the key lies on the
+        floor, 2: it is carried), with g the distance (at most 25) from the nearest agent to the
+        dragon, from the nearest agent to the key, or from the carrier to the door; ``shaping``
+        once escaped, 0 once the key is lost or no agent is left (and 0 without ``shaping``).
+
+        Returns:
+            The potential, a float in ``[0, shaping]``.
+        """
+        if not self.shaping or self.success:
+            return self.shaping if self.success else 0.0
+        live = sorted(self._agent_of_shape.values())
+        if not live:
+            return 0.0
+        if self._dragon is not None:
+            stage, goal, who = 0, np.array(self._dragon.position), live
+        elif self._key_position is not None:
+            stage, goal, who = 1, np.array(self._key_position), live
+        elif self._key_carrier in live:
+            stage, goal, who = 2, self.door_center, [self._key_carrier]
+        else:  # the key went through the portal with its carrier
+            return 0.0
+        xy = np.array([self._bodies[i].position for i in who], dtype=np.float64)
+        g = float(np.min(np.hypot(*(xy - goal).T)))
+        return self.shaping * (stage + 1 - min(g, SHAPING_DISTANCE) / SHAPING_DISTANCE) / 3
 
     def _remove_agent(self, i: int) -> None:
         """Take agent ``i``'s body and its control body out of the world (the base class read

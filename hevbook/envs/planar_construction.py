@@ -32,7 +32,13 @@ threshold.
 **Rewards.** Each newly placed puck gives the team ``12 / n_pucks`` (12 in an episode where every
 puck is placed, as in Push Block); every physics step costs ``1 / (5 max_steps)``, so every
 decision costs ``1 / max_steps`` and a whole episode of doing nothing scores -1. Every agent's
-reward is the group reward.
+reward is the group reward. With ``shaping`` s > 0 (design; 0, the paper's reward, by default)
+each decision also pays the change of the potential ``-s (12 / n_pucks) sum_i g_i / 10``, where
+``g_i`` is how far unplaced puck i is from being placed (its distance to the nearest target
+point minus ``distance_threshold``): a puck pushed 10 u nearer earns s times its placement
+reward, a puck pushed away costs as much, and over an episode these rewards sum to the
+potential's change from start to end, so they cannot be farmed by pushing back and forth
+(potential-based shaping, Ng, Harada and Russell 1999).
 
 **Termination and truncation.** The episode terminates when every puck is placed, and is
 truncated after ``max_steps`` decisions: 1,000 by default (5,000 physics steps, the limit of the
@@ -86,8 +92,8 @@ difference between compared agents, but :meth:`PlanarConstructionEnv.agent_vecto
 ``color_hues``          None     ``(lo, hi)``: random colours only of hues in ``[lo, hi)`` degrees
 ======================  =======  =============================================================
 
-Presets: ``small`` and the curriculum stages ``stage0`` .. ``stage3`` (see :data:`PRESETS` and
-:func:`curriculum`).
+Presets: ``small``, ``book`` (``small`` with ``shaping=0.5``) and the curriculum stages
+``stage0`` .. ``stage3`` (see :data:`PRESETS` and :func:`curriculum`).
 
 Version history: v0 (hevbook 0.1.0).
 """
@@ -127,6 +133,9 @@ PUCK_FRICTION_FORCE = 0.5 * 9.81 * PUCK_MASS
 PUCK_FRICTION_TORQUE = 2 / 3 * PUCK_FRICTION_FORCE * PUCK_RADIUS  # uniform pressure on a disc
 PUCK_HEIGHT = 1.0  # design, for the cameras
 PLACEMENT_REWARD = 12.0  # group reward for placing every puck (REFERENCE.md section 5)
+#: design: with ``shaping`` s, a puck brought this many units nearer to placement earns s times
+#: its placement reward (see the module docstring, **Rewards**).
+SHAPING_DISTANCE = 10.0
 TARGETS_PER_PUCK = 1.5  # REFERENCE.md section 5
 TARGET_RADIUS = 0.5  # design: footprint of a target point in the grids
 SPAWN_GAP = 0.5  # design: free space between any two spawned discs and between them and walls
@@ -288,6 +297,8 @@ OPTIONS = {
     "distance_threshold": Option(4.0, float_in(1.0, 32.0),
                                  "a puck this close to a target point is placed"),
     "max_steps": Option(1000, int_in(1, 100_000), "decisions before truncation"),
+    "shaping": Option(0.0, float_in(0.0, 1.0),
+                      "weight of the potential-based puck-progress reward (0: the paper's)"),
     "randomize_colors": Option(False, is_bool,
                                "draw new colours for the six wall and floor pieces every step"),
     "color_hues": Option(None, _hue_band,
@@ -301,6 +312,12 @@ PRESETS = {
     # Two to four pucks and a threshold twice the paper's: a random policy sometimes places one,
     # so learning starts, and 300 decisions are enough to cross the arena and back.
     "small": {"min_pucks": 2, "max_pucks": 4, "distance_threshold": 8.0, "max_steps": 300},
+    # ``small`` with the puck-progress reward: in ``small`` a random team places a puck in about
+    # one episode of fifteen, too rare to learn from in the book's budget of a few hundred
+    # episodes; every push towards a target now pays a little, and what a team earns from it
+    # over an episode depends only on where the pucks end up.
+    "book": {"min_pucks": 2, "max_pucks": 4, "distance_threshold": 8.0, "max_steps": 300,
+             "shaping": 0.5},
     **{f"stage{k}": curriculum(k) for k in range(len(CURRICULUM))},
 }
 
@@ -311,6 +328,7 @@ class PlanarConstructionEnv(ArenaEnv):
     OPTIONS = OPTIONS
     PRESETS = PRESETS
     KINDS = ("wall", "target", "puck", "placed_puck", "agent")
+    DELIVERY_EVENTS = ("puck_placed",)
     RL_CHANNELS = (Channel("target", {"target": 1.0}),
                    Channel("puck", {"puck": 1.0, "placed_puck": 0.5}),
                    Channel("self"), Channel("allies"), Channel("wall", {"wall": 1.0}))
@@ -358,6 +376,7 @@ class PlanarConstructionEnv(ArenaEnv):
         self.distance_threshold = float(o["distance_threshold"])
         # REFERENCE.md section 5: -1 / limit per physics step, SUBSTEPS physics steps a decision
         self.time_penalty_per_step = -1.0 / self.max_steps
+        self.shaping = float(o["shaping"])
         self.rl_cell_size = ARENA_WIDTH * GRID_MARGIN / RL_ROWS
         self.gt_cell_size = ARENA_WIDTH * GRID_MARGIN / GT_ROWS
         self.piece_colors = PIECE_COLORS.copy()
@@ -379,6 +398,7 @@ class PlanarConstructionEnv(ArenaEnv):
             for p in pucks]
         self._puck_ids = np.array([body.id for body in self._pucks], dtype=np.int64)
         self.placed = np.zeros(self.n_pucks, dtype=bool)
+        self._potential = self.shaping_potential(pucks)
         self._puck_radius = np.full(self.n_pucks, PUCK_RADIUS)
         for i, p in enumerate(agents):
             body, control = world.add_agent("disc", AGENT_RADIUS, AGENT_MASS, AGENT_PUSH, p,
@@ -488,6 +508,10 @@ class PlanarConstructionEnv(ArenaEnv):
                 self.placed[newly] = True
                 events = ["puck_placed"] * int(newly.size)
         reward = PLACEMENT_REWARD / self.n_pucks * len(events)
+        if self.shaping:
+            potential = self.shaping_potential()
+            reward += potential - self._potential
+            self._potential = potential
         self.success = bool(self.placed.all())
         return reward, events, [], self.success
 
@@ -501,6 +525,29 @@ class PlanarConstructionEnv(ArenaEnv):
             self._puck_key = key
             self._puck_xy = self._world.body_poses(self._puck_ids)[:, :2]
         return self._puck_xy.copy()
+
+    def shaping_potential(self, pucks=None) -> float:
+        """The potential of the puck-progress reward (module docstring, **Rewards**): minus
+        ``shaping`` times the placement reward of one puck times, summed over the unplaced
+        pucks, how far each is from being placed (its distance to the nearest target point
+        beyond the threshold) in units of ``SHAPING_DISTANCE``. 0 when ``shaping`` is 0 or every
+        puck is placed.
+
+        Args:
+            pucks: puck centres ``(n_pucks, 2)``, or ``None`` for the pucks' positions now.
+
+        Returns:
+            The potential, a float <= 0.
+        """
+        if not self.shaping:
+            return 0.0
+        pucks = self.puck_positions() if pucks is None else np.asarray(pucks, float)
+        waiting = ~self.placed
+        d2 = ((pucks[waiting, None, :] - self.targets[None]) ** 2).sum(-1)
+        gap = np.maximum(np.sqrt(d2.min(axis=1)) - self.distance_threshold, 0.0) \
+            if waiting.any() else np.zeros(0)
+        return float(-self.shaping * PLACEMENT_REWARD / self.n_pucks
+                     * gap.sum() / SHAPING_DISTANCE)
 
     def nearest_targets(self, points=None) -> np.ndarray:
         """The nearest target point to each of ``points`` ``(n, 2)`` (default: the pucks).

@@ -120,6 +120,7 @@ class PushBlockEnv(ArenaEnv):
     OPTIONS = OPTIONS
     PRESETS = PRESETS
     KINDS = ("wall", "goal", "block1", "block2", "block3", "agent")
+    DELIVERY_EVENTS = ("block1_in_goal", "block2_in_goal", "block3_in_goal")
     RL_CHANNELS = (Channel("self"), Channel("allies"),
                    Channel("block", {"block1": 1 / 3, "block2": 2 / 3, "block3": 1.0}),
                    Channel("goal", {"goal": 1.0}), Channel("wall", {"wall": 1.0}))

@@ -207,17 +207,20 @@ _SCALE = {
 }
 
 #: per profile and env: ``(preset, agent steps)`` of the MARL grid. The book presets are small
-#: versions of each task (see each env's ``PRESETS``): Push Block ``tiny`` (one block a unit
-#: from the goal, 50 decisions) is learnt within the budget (world frame, seed 0: a success
-#: rate of 0.40 after 400 k agent steps with the minibatch below, 0.40 to 0.46 after 1 M); Planar Construction ``stage0`` (1,000 decisions) was
-#: not (0.05 after 400 k), so its 300-decision ``small`` is used; the Dungeon Escape preset has
-#: not been probed yet. The paper trains the full tasks for ML-Agents' stock step counts
-#: (REFERENCE.md section 9).
+#: versions of each task (see each env's ``PRESETS``). Push Block ``tiny`` (one block a unit
+#: from the goal, 50 decisions) is learnt within the budget (world frame, seed 0: a success rate
+#: of 0.40 after 400 k agent steps with the minibatch below, 0.40 to 0.46 after 1 M). The other
+#: two use their ``book`` presets, the paper's task made smaller and given a potential-based
+#: progress reward: on Dungeon Escape ``slow_dragon`` a random team escapes in 5 % of episodes and
+#: MA-POCA reached a success rate of 0.01 after 440 k agent steps (world frame, seed 0); on
+#: Planar Construction ``stage0`` reached 0.05 after 400 k, and in ``small`` a random team places
+#: a puck in about one episode of fifteen. The paper trains the full tasks for ML-Agents' stock
+#: step counts (REFERENCE.md section 9).
 MARL_TASKS = {
     "ci": {"push_block": ("tiny", 2_048), "dungeon_escape": ("slow_dragon", 2_048),
            "planar_construction": ("stage0", 2_048)},
-    "book": {"push_block": ("tiny", 1_000_000), "dungeon_escape": ("slow_dragon", 800_000),
-             "planar_construction": ("small", 500_000)},
+    "book": {"push_block": ("tiny", 1_000_000), "dungeon_escape": ("book", 800_000),
+             "planar_construction": ("book", 500_000)},
     "paper": {"push_block": (None, 15_000_000), "dungeon_escape": (None, 20_000_000),
               "planar_construction": (None, 20_000_000)},
 }

@@ -72,7 +72,7 @@ def play_episodes(env, make_policy: Callable[[int], Callable], seeds: Sequence[i
             obs, _, _, _, infos = env.step(policy(env, obs))
             info = next(iter(infos.values()))
             total += info["group_reward"]
-            delivered += sum(e.endswith("_in_goal") for e in info["events"])
+            delivered += env.count_deliveries(info["events"])
             length += 1
         out["seeds"].append(seed)
         out["length"].append(length)

@@ -669,7 +669,7 @@ class VectorTeams:
             self.finished.append({
                 "return": float(self.returns[k]), "length": int(self.lengths[k]),
                 "success": bool(env.success), "terminated": bool(terminated[k]),
-                "delivered": sum(e.endswith("_in_goal") for e in self.events[k]),
+                "delivered": env.count_deliveries(self.events[k]),
                 "events": len(self.events[k])})
             self._reset(k)
         return rewards, terminated, truncated, final_obs, final_alive
