@@ -158,11 +158,12 @@ def test_shaping_pays_puck_progress_and_sums_to_the_change_of_its_potential():
     rest = 0.5 * 12.0 / 2 * gap / pc.SHAPING_DISTANCE
     assert rewards["agent_0"] == pytest.approx(6.0 + rest - 1.0 / env.max_steps, abs=1e-3)
     # the same episodes, only the rewards differ
-    book, small = (hevbook.make_env("planar_construction", preset=p) for p in ("book", "small"))
-    for e in (book, small):
+    shaped, plain = (hevbook.make_env("planar_construction", preset="book", shaping=s)
+                     for s in (0.5, 0.0))
+    for e in (shaped, plain):
         e.reset(seed=11)
-    assert np.array_equal(book.puck_positions(), small.puck_positions())
-    assert book.shaping == 0.5 and small.shaping == 0.0
+    assert np.array_equal(shaped.puck_positions(), plain.puck_positions())
+    assert hevbook.make_env("planar_construction", preset="book").shaping == 0.5
 
 
 def test_there_is_no_arena_rotation_option():
