@@ -92,8 +92,8 @@ difference between compared agents, but :meth:`PlanarConstructionEnv.agent_vecto
 ``color_hues``          None     ``(lo, hi)``: random colours only of hues in ``[lo, hi)`` degrees
 ======================  =======  =============================================================
 
-Presets: ``small``, ``book`` (three agents, one or two pucks, ``shaping=0.5``) and the stages
-of the curriculum, ``stage0`` .. ``stage3`` (see :data:`PRESETS` and :func:`curriculum`).
+Presets: ``small``, ``book`` (``small`` with ``shaping=0.5``) and the stages of the
+curriculum, ``stage0`` .. ``stage3`` (see :data:`PRESETS` and :func:`curriculum`).
 
 Version history: v0 (hevbook 0.1.0).
 """
@@ -312,15 +312,14 @@ PRESETS = {
     # Two to four pucks and a threshold twice the paper's: a random policy sometimes places one,
     # so learning starts, and 300 decisions are enough to cross the arena and back.
     "small": {"min_pucks": 2, "max_pucks": 4, "distance_threshold": 8.0, "max_steps": 300},
-    # For the book's budget of a few hundred thousand agent steps: in ``small`` a random team
-    # places a puck in about one episode of fifteen, and MA-POCA with six agents and the
-    # puck-progress reward placed 0.17 pucks an episode and finished none after 500 k agent
-    # steps (world frame, seed 0). Three agents and one or two pucks: twice the decisions for the
-    # same agent steps, and a placed puck is often the whole task; every push towards a target
-    # pays a little, and what a team earns from that over an episode depends only on where the
-    # pucks end up.
-    "book": {"n_agents": 3, "min_pucks": 1, "max_pucks": 2, "distance_threshold": 8.0,
-             "max_steps": 300, "shaping": 0.5},
+    # ``small`` with the puck-progress reward, for the book's budget of a few hundred episodes:
+    # in ``small`` a random team places a puck in about one episode of fifteen, too rare to learn
+    # from; every push towards a target now pays a little, and what a team earns from that over
+    # an episode depends only on where the pucks end up. (Three agents on one or two pucks,
+    # twice the decisions for the same agent steps, learnt nothing in 300 k: its agents seldom
+    # meet a puck.)
+    "book": {"min_pucks": 2, "max_pucks": 4, "distance_threshold": 8.0, "max_steps": 300,
+             "shaping": 0.5},
     **{f"stage{k}": curriculum(k) for k in range(len(CURRICULUM))},
 }
 
