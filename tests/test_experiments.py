@@ -115,7 +115,8 @@ def _marl_result(env, frame, seed, lengths, success, arena="rotated"):
             "run": {"env": env, "frame": frame, "seed": seed, "preset": "tiny", "arena": arena,
                     "steps": 1000},
             "summary": {"success_rate": float(np.mean(success)),
-                        "length_mean": float(np.mean(lengths))},
+                        "length_mean": float(np.mean(lengths)),
+                        "delivered": float(np.mean(success))},
             "episodes": {"length": lengths, "success": success},
             "train": {"seconds": 30.0}}
 
@@ -138,6 +139,7 @@ def test_marl_verdicts_read_shorter_episodes_as_better():
         r["run"]["frame"], r["run"]["frame"]))) for r in results]
     assert tables.marl_table(flipped)["rows"]["push_block"]["verdict"] == "not reproduced"
     assert "push_block (tiny, rotated)" in tables.marl_markdown(table)
+    assert row["cells"]["ego"]["delivered"]["iqm"] == pytest.approx(0.5)
 
 
 def test_a_marl_run_trains_evaluates_stores_and_is_not_run_twice(tmp_path):

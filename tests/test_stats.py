@@ -114,3 +114,14 @@ def test_evaluation_summaries_give_the_paper_style_length_in_the_papers_unit():
     # the paper counts physics steps / 10: a decision is 5 physics steps, so half a unit
     assert s["paper_unit_mean"] == pytest.approx(7.5)
     assert s["length_mean"] == pytest.approx(130 / 3)
+
+
+def test_the_batched_iqm_bootstrap_matches_the_loop_over_resamples():
+    rng = np.random.default_rng(3)
+    scores = [rng.normal(size=5), rng.normal(size=3) + 2.0]
+    fast = stratified_bootstrap_ci(scores, n_resamples=4000, seed=2)
+    slow = stratified_bootstrap_ci(scores, statistic=lambda t: interquartile_mean(t),
+                                   n_resamples=4000, seed=2)
+    assert fast[0] == slow[0]
+    # different draws of the same distribution: the ends agree to bootstrap noise
+    assert abs(fast[1] - slow[1]) < 0.1 and abs(fast[2] - slow[2]) < 0.1

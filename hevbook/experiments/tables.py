@@ -193,8 +193,8 @@ def perception_table(results: list[dict]) -> dict:
 
 
 def marl_table(results: list[dict]) -> dict:
-    """Table 3 from MARL results: per env (and arena) and frame, success rate and episode length
-    (timeouts at the limit) across seeds, the paper-style mean +- sd over the successful
+    """Table 3 from MARL results: per env (and arena) and frame, success rate, episode length
+    (timeouts at the limit) and objects delivered an episode across seeds, the paper-style mean +- sd over the successful
     episodes of all seeds, the probability that world-centric teams finish sooner, verdicts.
 
     Args:
@@ -225,6 +225,9 @@ def marl_table(results: list[dict]) -> dict:
                 "seeds": sorted(r["run"]["seed"] for r in runs),
                 "success": interval([r["summary"]["success_rate"] for r in runs]),
                 "length": interval([r["summary"]["length_mean"] for r in runs]),
+                # objects brought home an episode (blocks, escapes, pucks placed): the progress
+                # of teams that seldom finish
+                "delivered": interval([r["summary"]["delivered"] for r in runs]),
                 "paper_style": {"mean": float(np.mean(lengths)) if lengths else None,
                                 "sd": float(np.std(lengths)) if lengths else None,
                                 "paper_unit_mean": (float(np.mean(lengths)) / PAPER_UNIT
@@ -352,14 +355,15 @@ def perception_markdown(table: dict) -> str:
 
 
 def marl_markdown(table: dict) -> str:
-    """Table 3 as Markdown: episode length and success per frame beside the paper.
+    """Table 3 as Markdown: success, episode length and objects delivered per frame beside the
+    paper.
 
     Args:
         table: from :func:`marl_table`.
     """
     lines = ["| env (preset, arena) | frame | success | length, decisions (timeouts at the "
-             "limit) | paper-style mean +- sd, in the paper's unit | paper (full task) | "
-             "P(world shorter) |", "|---" * 7 + "|"]
+             "limit) | delivered an episode | paper-style mean +- sd, in the paper's unit | "
+             "paper (full task) | P(world shorter) |", "|---" * 8 + "|"]
     for name, row in table["rows"].items():
         for frame, cell in row["cells"].items():
             ps = cell["paper_style"]
@@ -370,7 +374,8 @@ def marl_markdown(table: dict) -> str:
                      if row["paper"] else "-")
             p = row["p_world_better"].get(frame)
             lines.append(f"| {row['env']} ({row['preset']}, {row['arena']}) | {frame} | "
-                         f"{_fmt(cell['success'], 1, 2)} | {_fmt(cell['length'])} | {style} | "
+                         f"{_fmt(cell['success'], 1, 2)} | {_fmt(cell['length'])} | "
+                         f"{_fmt(cell['delivered'], 1, 2)} | {style} | "
                          f"{paper} | {'-' if p is None else f'{p:.2f}'} |")
     lines += ["", "Verdicts: " + ", ".join(f"{name}: **{row['verdict']}**"
                                            for name, row in table["rows"].items()

@@ -79,9 +79,15 @@ def stratified_bootstrap_ci(scores, statistic: Callable = interquartile_mean,
     if int(n_resamples) < 100:
         raise ValueError(f"n_resamples must be at least 100, got {n_resamples!r}")
     rng = np.random.default_rng(seed)
-    draws = np.empty(int(n_resamples))
-    for b in range(draws.size):
-        draws[b] = statistic([t[rng.integers(0, t.size, size=t.size)] for t in tasks])
+    n = int(n_resamples)
+    if statistic is interquartile_mean:  # all resamples at once: one row each
+        pooled = np.concatenate([t[rng.integers(0, t.size, size=(n, t.size))] for t in tasks],
+                                axis=1)
+        draws = _scipy_stats.trim_mean(pooled, 0.25, axis=1)
+    else:
+        draws = np.empty(n)
+        for b in range(n):
+            draws[b] = statistic([t[rng.integers(0, t.size, size=t.size)] for t in tasks])
     alpha = (1.0 - confidence) / 2
     low, high = np.quantile(draws, [alpha, 1.0 - alpha])
     return float(statistic(tasks)), float(low), float(high)
