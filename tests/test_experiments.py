@@ -9,14 +9,16 @@ import pytest
 from hevbook import experiments
 from hevbook.cli import main
 from hevbook.experiments import tables
-from hevbook.experiments.grid import ENV_ORDER
+from hevbook.experiments.grid import ENV_ORDER, LOOP_ENVS
 
 
 @pytest.mark.parametrize("profile", ["ci", "book", "paper"])
 def test_grids_list_every_cell_once_push_block_first_seed_by_seed(profile):
     loop = experiments.grid("loop", profile)
     assert {r.team.id for r in loop} <= {r.id for r in experiments.grid("marl", profile)}
-    assert len({r.perception.id for r in loop}) == 3  # one model per env
+    # one model per env of the loop
+    assert len({r.perception.id for r in loop}) == len(LOOP_ENVS[profile])
+    assert all("shaping" not in r.perception.dataset.options for r in loop)
     for kind in ("perception", "marl"):
         runs = experiments.grid(kind, profile)
         ids = [r.id for r in runs]

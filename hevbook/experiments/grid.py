@@ -327,9 +327,22 @@ def _preset_options(env: str, preset: str | None) -> dict:
     return dict(ENVS[env].PRESETS[preset]) if preset is not None else {}
 
 
+#: per profile: the envs whose world-frame teams the closed loop plays. The book grid leaves out
+#: Planar Construction: its world-frame team finishes no episode at the book budget (seed 0:
+#: success 0.00 and 0.17 pucks placed an episode in 100 evaluation episodes), so there is no
+#: episode length or success to lose on a predicted map, and the 0.8 CPU-hour its loop would
+#: take goes to the tables.
+LOOP_ENVS = {"ci": ENV_ORDER, "book": ("push_block", "dungeon_escape"), "paper": ENV_ORDER}
+
+#: env options that change rewards or limits only, not what a camera sees: left out of the
+#: closed loop's scene datasets.
+_REWARD_OPTIONS = ("max_steps", "shaping")
+
+
 def loop_grid(profile: str) -> list[LoopRun]:
     """The closed-loop runs of a profile: every world-frame team of the MARL grid (rotated
-    arena), each with the one model trained on its preset's scenes.
+    arena) of the envs in :data:`LOOP_ENVS`, each with the one model trained on its preset's
+    scenes.
 
     Args:
         profile: ``"ci"``, ``"book"`` or ``"paper"``.
@@ -340,14 +353,15 @@ def loop_grid(profile: str) -> list[LoopRun]:
     _check_profile(profile)
     s = _SCALE[profile]
     runs = []
-    for env in ENV_ORDER:
+    for env in LOOP_ENVS[profile]:
         preset, _ = MARL_TASKS[profile][env]
         options = _preset_options(env, preset)
         name = f"{env}-{preset}" if preset else f"{env}-task"
         # episodes are cut at the preset's limit or the grid's decisions, whichever is shorter;
         # the scripted team ends Push Block tiny episodes early (about 12 decisions), so that
         # dataset holds more episodes for about as many scenes as the others
-        dataset = DatasetSpec(name, env, {k: v for k, v in options.items() if k != "max_steps"},
+        dataset = DatasetSpec(name, env,
+                              {k: v for k, v in options.items() if k not in _REWARD_OPTIONS},
                               s["loop_dataset_episodes"][env],
                               min(int(options.get("max_steps", s["decisions"])), s["decisions"]),
                               _DATASET_SEEDS["loop"] + 1000 * ENV_ORDER.index(env),
@@ -408,15 +422,19 @@ def find_run(kind: str, profile: str, run_id: str):
 
 
 #: costs used by :func:`grid_cost`, measured on this project's 2-core machine with one thread a
-#: run beside one other run: seconds per perception step (batch 8, CNN, 120 x 56), per closed-loop
-#: decision (rendering and one HEV-CVT inference; an estimate), per 1,000
-#: MARL agent steps of each env (Push Block ``tiny`` 1,400 agent steps/s, Planar Construction
-#: ``stage0`` 750; Dungeon Escape not yet measured, taken as Push Block's), per recorded sample
-#: (Planar Construction, six cameras: 0.015 s beside two other jobs; Push Block tiny 0.0034).
+#: run, wall-clock seconds of the grid's own runs (two at a time; those run three at a time
+#: scaled by 2/3): per perception step (batch 8, CNN, 120 x 56; Push Block 945 s and Planar
+#: Construction 1,347 s for 3,000 steps, Dungeon Escape taken as Push Block), per closed-loop
+#: decision (rendering and one HEV-CVT inference; an estimate), per 1,000 MARL agent steps
+#: (Push Block ``tiny`` 938 s for 1 M; Dungeon Escape ``book`` 1,454 s for 800 k and Planar
+#: Construction ``book`` 927 s for 500 k, three at a time), per recorded sample (Planar
+#: Construction, six cameras: 0.015 s beside two other jobs; Push Block tiny 0.0034).
 #: Recording and closed-loop costs count every episode to its limit: an upper bound.
-_COST = {"perception_step_s": 0.29, "record_sample_s": 0.01, "loop_decision_s": 0.02,
-         "marl_kilostep_s": {"push_block": 0.71, "dungeon_escape": 0.71,
-                             "planar_construction": 1.33}}
+_COST = {"perception_step_s": {"push_block": 0.315, "dungeon_escape": 0.315,
+                               "planar_construction": 0.449},
+         "record_sample_s": 0.01, "loop_decision_s": 0.02,
+         "marl_kilostep_s": {"push_block": 0.94, "dungeon_escape": 1.21,
+                             "planar_construction": 1.24}}
 
 
 def grid_cost(profile: str) -> dict:
@@ -438,8 +456,9 @@ def grid_cost(profile: str) -> dict:
     # to the preset's limit
     loop = sum(r.episodes * r.perception.dataset.max_steps
                for r in loop_grid(profile)) * _COST["loop_decision_s"]
-    hours = {"perception": sum(r.steps for r in perception) * _COST["perception_step_s"] / 3600,
-             "loop": (sum(m.steps for m in models.values()) * _COST["perception_step_s"]
+    step_s = _COST["perception_step_s"]
+    hours = {"perception": sum(r.steps * step_s[r.dataset.env] for r in perception) / 3600,
+             "loop": (sum(m.steps * step_s[m.dataset.env] for m in models.values())
                       + loop) / 3600,
              "marl": sum(r.steps / 1000 * _COST["marl_kilostep_s"][r.env] for r in marl) / 3600,
              "datasets": record * _COST["record_sample_s"] / 3600}
