@@ -437,6 +437,30 @@ _COST = {"perception_step_s": {"push_block": 0.315, "dungeon_escape": 0.315,
                              "planar_construction": 1.24}}
 
 
+def training_cost(run) -> float:
+    """The estimated training seconds of one perception or MARL run (one thread, beside one
+    other run on this project's 2-core machine), from :data:`_COST`.
+
+    Args:
+        run: a :class:`PerceptionRun` or :class:`MarlRun`.
+
+    Returns:
+        Seconds.
+
+    Raises:
+        ValueError: for another kind of run.
+    """
+    if isinstance(run, PerceptionRun):
+        return run.steps * _COST["perception_step_s"][run.dataset.env]
+    if isinstance(run, MarlRun):
+        return run.steps / 1000 * _COST["marl_kilostep_s"][run.env]
+    raise ValueError(f"training_cost needs a PerceptionRun or a MarlRun, got {run!r}")
+
+
+#: the CPU-hours the ``book`` grid was meant to fit in (on this project's 2-core machine).
+BOOK_BUDGET_CPU_HOURS = 20.0
+
+
 def grid_cost(profile: str) -> dict:
     """A CPU-hours estimate of a profile's whole grid, from costs measured on this project's
     2-core machine (one thread a run); only meaningful for the CPU profiles.
@@ -456,11 +480,9 @@ def grid_cost(profile: str) -> dict:
     # to the preset's limit
     loop = sum(r.episodes * r.perception.dataset.max_steps
                for r in loop_grid(profile)) * _COST["loop_decision_s"]
-    step_s = _COST["perception_step_s"]
-    hours = {"perception": sum(r.steps * step_s[r.dataset.env] for r in perception) / 3600,
-             "loop": (sum(m.steps * step_s[m.dataset.env] for m in models.values())
-                      + loop) / 3600,
-             "marl": sum(r.steps / 1000 * _COST["marl_kilostep_s"][r.env] for r in marl) / 3600,
+    hours = {"perception": sum(map(training_cost, perception)) / 3600,
+             "loop": (sum(map(training_cost, models.values())) + loop) / 3600,
+             "marl": sum(map(training_cost, marl)) / 3600,
              "datasets": record * _COST["record_sample_s"] / 3600}
     return {"runs": {"perception": len(perception), "marl": len(marl)},
             "cpu_hours": hours, "total_cpu_hours": sum(hours.values())}
