@@ -283,8 +283,16 @@ def _cmd_experiment(args) -> int:
     results = args.results or experiments.default_results_dir(profile)
     if args.threads < 1:
         raise ValueError(f"--threads must be a positive integer, got {args.threads}")
-    if sum(map(bool, (args.list, args.run, args.summary, args.cost))) > 1:
-        raise ValueError("--list, --run, --summary and --cost go one at a time")
+    if sum(map(bool, (args.list, args.run, args.summary, args.cost, args.examples))) > 1:
+        raise ValueError("--list, --run, --summary, --cost and --examples go one at a time")
+    if args.examples:
+        if args.kind != "perception":
+            raise ValueError(f"--examples is for the perception grid, not {args.kind!r}")
+        written = experiments.runner.write_missing_examples(profile, work, results, args.only,
+                                                            args.threads)
+        print(f"experiment perception: wrote {len(written)} example files"
+              + "".join(f"\n  {p}" for p in written))
+        return 0
     if args.cost:
         cost = experiments.grid_cost(profile)
         print(f"experiment {profile} grids: {cost['runs']['perception']} perception runs, "
@@ -574,6 +582,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--summary", action="store_true",
                    help="only summarise the finished runs into the table")
     p.add_argument("--cost", action="store_true", help="estimate the grid's CPU-hours and stop")
+    p.add_argument("--examples", action="store_true",
+                   help="perception: store the qualitative predictions of finished seed-0 runs "
+                        "that have none (their models must be in --work) and stop")
     p.add_argument("--work", default=None,
                    help="checkpoints and datasets (default runs/experiments/PROFILE)")
     p.add_argument("--results", default=None,

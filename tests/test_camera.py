@@ -103,3 +103,20 @@ def test_debug_camera_frames_the_arena():
     assert (uv >= 0).all() and (uv[:, 0] < 640).all() and (uv[:, 1] < 360).all()
     with pytest.raises(ValueError, match="elevation_deg.*90"):
         debug_camera(env, elevation_deg=90)
+
+
+def test_views_montage_tiles_a_samples_cameras_in_rows():
+    import torch
+
+    from hevbook.render import views_montage
+
+    images = torch.rand(6, 3, 4, 5)
+    tiled = views_montage(images)
+    assert tiled.shape == (12, 10, 3)
+    assert np.allclose(tiled[4:8, 5:10], images[3].permute(1, 2, 0).numpy())  # agent 1, right
+    odd = views_montage(np.full((5, 4, 5, 3), 7, np.uint8), per_row=2)
+    assert odd.shape == (12, 10, 3) and odd.dtype == np.uint8 and (odd[8:, 5:] == 0).all()
+    with pytest.raises(ValueError, match="per_row must be a positive integer, got 0"):
+        views_montage(images, per_row=0)
+    with pytest.raises(ValueError, match=r"images must be \(cameras, 3, H, W\)"):
+        views_montage(np.zeros((6, 4, 5)))

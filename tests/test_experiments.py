@@ -193,6 +193,21 @@ def test_a_perception_run_records_trains_and_scores_against_both_baselines(tmp_p
     assert all(os.path.isfile(m) for m in manifests)
     heldout = json.loads(open(manifests[1]).read())
     assert heldout["env_options"]["color_hues"] == [300.0, 360.0]
+    # seed 0 stores its predictions of a few held-out scenes, and the scenes' camera images
+    from hevbook.experiments import examples
+
+    shown = examples.read_examples(results, "planar_construction")
+    assert list(shown["frames"]) == ["world"]
+    world = shown["frames"]["world"]
+    n = examples.EXAMPLE_SAMPLES
+    assert shown["images"].shape[:2] == (n, 6) and shown["images"].dtype == np.uint8
+    assert world["probabilities"].shape == world["target"].shape == (n, 2, 64, 128)
+    assert 0.0 <= world["probabilities"].min() and world["probabilities"].max() <= 1.0
+    assert set(np.unique(world["target"])) <= {0.0, 1.0} and world["classes"] == out["classes"]
+    # the backfill has nothing left to write; a run of another seed writes none
+    assert experiments.runner.write_missing_examples("ci", work, results) == []
+    with pytest.raises(ValueError, match="at least 3 validation samples"):
+        examples.example_indices([1, 2])
 
 
 def test_a_closed_loop_run_trains_its_team_and_model_once_and_plays_three_variants(tmp_path):
@@ -229,3 +244,8 @@ def test_the_command_lists_runs_estimates_and_refuses_bad_input(tmp_path, capsys
     assert "jobs must be a positive integer, got 0" in capsys.readouterr().err
     assert main(["experiment", "marl", "--summary", "--results", str(tmp_path)]) == 0
     assert (tmp_path / "table3.md").is_file()
+    assert main(["experiment", "marl", "--examples", "--results", str(tmp_path)]) == 2
+    assert "--examples is for the perception grid, not 'marl'" in capsys.readouterr().err
+    assert main(["experiment", "perception", "--profile", "ci", "--examples", "--work",
+                 str(tmp_path / "work"), "--results", str(tmp_path)]) == 0
+    assert "wrote 0 example files" in capsys.readouterr().out

@@ -228,6 +228,10 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
                       "empty": _iou_row(evaluate(empty_probabilities, ds, val_idx), classes),
                       "samples": len(val_idx),
                       "episodes": len(set(ds.episode_of_sample[val_idx].tolist()))}
+        if run.seed == 0:  # a few qualitative predictions, small enough to commit
+            from .examples import write_examples
+
+            write_examples(run, model, prior, ds, val_idx, results_dir)
         held = None
         if heldout is not None:
             hs = open_dataset(heldout, target=run.target)
@@ -245,6 +249,50 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
                   eval_seconds=eval_seconds)
     _write_json(result_path(results_dir, run), result)
     return _plain(result)
+
+
+def write_missing_examples(profile: str, work_dir: str, results_dir: str,
+                           only: str | None = None, threads: int = 1) -> list[str]:
+    """Write the qualitative examples (:mod:`~hevbook.experiments.examples`) of every finished
+    seed-0 perception run that has none yet and whose model is still in the work directory.
+
+    Args:
+        profile: the grid's profile.
+        work_dir: the work directory (models, datasets).
+        results_dir: the results directory.
+        only: a glob on run ids, or ``None``.
+        threads: torch threads.
+
+    Returns:
+        The files written.
+    """
+    import torch
+
+    from ..data import open_dataset, split_by_episode
+    from ..perception import MapPrior, load_model
+    from ..perception.train import METRICS_NAME, PerceptionTrainConfig
+    from .examples import examples_path, write_examples
+    from .grid import grid
+
+    written = []
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for run in grid("perception", profile, only):
+            out = os.path.join(work_dir, run.id)
+            if (run.seed != 0 or read_result(results_dir, run) is None
+                    or os.path.isfile(examples_path(results_dir, run))
+                    or not os.path.isfile(os.path.join(out, METRICS_NAME))):
+                continue
+            ds = open_dataset(os.path.join(work_dir, "data", run.dataset.name),
+                              target=run.target)
+            fraction = PerceptionTrainConfig.__dataclass_fields__["val_fraction"].default
+            train_idx, val_idx = split_by_episode(ds, fraction, seed=run.seed)
+            written.append(write_examples(run, load_model(out), MapPrior.fit(ds, train_idx), ds,
+                                          val_idx, results_dir))
+    finally:
+        torch.set_num_threads(threads_before)
+    return written
 
 
 def _curve(log: dict, points: int = 100) -> dict:

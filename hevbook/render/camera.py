@@ -313,3 +313,35 @@ def debug_camera(env, image_size=(640, 360), hfov_deg: float = 60.0,
         dist /= 1.02
         R_wc, t_wc = R_try, t_try
     return camera, R_wc, t_wc
+
+
+def views_montage(images, per_row: int = 2) -> np.ndarray:
+    """The camera images of one sample as one picture: ``per_row`` images a row, in order (a
+    row per agent for rigs of ``per_row`` cameras each).
+
+    Args:
+        images: ``(cameras, 3, H, W)`` floats in [0, 1] (a dataset item's ``images``, a tensor
+            or an array) or ``(cameras, H, W, 3)`` uint8.
+        per_row: images a row.
+
+    Returns:
+        ``(rows * H, per_row * W, 3)``, float in [0, 1] or uint8 as given; a short last row is
+        padded with black.
+
+    Raises:
+        ValueError: for another shape or a ``per_row`` below 1.
+    """
+    imgs = np.asarray(images)
+    if isinstance(per_row, bool) or not isinstance(per_row, int) or per_row < 1:
+        raise ValueError(f"per_row must be a positive integer, got {per_row!r}")
+    if imgs.ndim == 4 and imgs.shape[1] == 3 and imgs.shape[-1] != 3:
+        imgs = imgs.transpose(0, 2, 3, 1)
+    if imgs.ndim != 4 or imgs.shape[-1] != 3:
+        raise ValueError(f"images must be (cameras, 3, H, W) or (cameras, H, W, 3), got "
+                         f"{imgs.shape}")
+    n = imgs.shape[0]
+    rows = -(-n // per_row)
+    padded = np.zeros((rows * per_row, *imgs.shape[1:]), dtype=imgs.dtype)
+    padded[:n] = imgs
+    return np.concatenate([np.concatenate(list(padded[r * per_row:(r + 1) * per_row]), axis=1)
+                           for r in range(rows)], axis=0)

@@ -1,0 +1,141 @@
+"""Qualitative predictions of the perception grid: what the seed-0 model of every cell predicts
+on a few fixed held-out samples, small enough to commit beside the results.
+
+For each dataset the same samples are used in every frame (the validation split of seed 0 is
+the same whatever the target frame), so a figure can put the world-centric and ego-centric
+predictions of one scene side by side:
+
+* ``perception/DATASET/examples-images.npz``: ``images`` uint8 ``(samples, cameras, H, W, 3)``,
+  ``samples`` (their indices in the dataset), once per dataset;
+* ``perception/DATASET/FRAME/seed0-examples.npz``: ``probabilities`` and ``target`` uint8
+  ``(samples, classes, h, w)`` (probabilities times 255), ``samples``, ``classes``, and the
+  map prior's ``prior`` uint8 ``(classes, h, w)``.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+
+import numpy as np
+
+#: held-out samples per dataset
+EXAMPLE_SAMPLES = 3
+
+
+def example_indices(val_idx, n: int = EXAMPLE_SAMPLES) -> list[int]:
+    """``n`` samples spread evenly over a validation split (the same split gives the same ones).
+
+    Args:
+        val_idx: the validation samples, in order.
+        n: how many.
+
+    Returns:
+        Sample indices.
+
+    Raises:
+        ValueError: for fewer validation samples than ``n`` or ``n < 1``.
+    """
+    val_idx = [int(i) for i in val_idx]
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if len(val_idx) < n:
+        raise ValueError(f"{n} examples need at least {n} validation samples, got {len(val_idx)}")
+    picks = np.linspace(0, len(val_idx) - 1, n + 2)[1:-1].round().astype(int)
+    return [val_idx[k] for k in picks]
+
+
+def examples_path(results_dir: str, run) -> str:
+    """Where a perception run's examples go (beside its result)."""
+    return os.path.join(results_dir, run.id + "-examples.npz")
+
+
+def images_path(results_dir: str, dataset_name: str) -> str:
+    """Where a dataset's example images go."""
+    return os.path.join(results_dir, "perception", dataset_name, "examples-images.npz")
+
+
+def _save_npz(path: str, **arrays) -> None:
+    from ..data.format import write_atomic
+
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    write_atomic(path, lambda f: f.write(buffer.getvalue()))
+
+
+def write_examples(run, model, prior, dataset, val_idx, results_dir: str) -> str:
+    """Predict the example samples with a trained model and store them (and, once per dataset,
+    their camera images).
+
+    Args:
+        run: the :class:`~hevbook.experiments.grid.PerceptionRun`.
+        model: its trained :class:`~hevbook.perception.model.HEVCVT`.
+        prior: its :class:`~hevbook.perception.baselines.MapPrior`.
+        dataset: the run's dataset, opened for its target frame.
+        val_idx: the run's validation samples.
+        results_dir: the results directory.
+
+    Returns:
+        The examples file's path.
+    """
+    import torch
+
+    from ..perception.train import collate
+
+    picks = example_indices(val_idx)
+    items = [dataset[i] for i in picks]
+    batch = collate(items)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            probabilities = torch.sigmoid(model(batch["images"], batch["intrinsics"],
+                                                batch["rotations"], batch["camera_valid"]))
+    finally:
+        model.train(was_training)
+
+    def to_u8(x):
+        return np.asarray(torch.as_tensor(x).clamp(0, 1).mul(255).round(), dtype=np.uint8)
+
+    path = examples_path(results_dir, run)
+    _save_npz(path, probabilities=to_u8(probabilities), target=to_u8(batch["target"]),
+              prior=to_u8(prior.occupancy), samples=np.array(picks, dtype=np.int64),
+              classes=np.array(dataset.manifest["classes"]))
+    images = images_path(results_dir, run.dataset.name)
+    if not os.path.isfile(images):
+        _save_npz(images, images=to_u8(batch["images"].permute(0, 1, 3, 4, 2)),
+                  samples=np.array(picks, dtype=np.int64))
+    return path
+
+
+def read_examples(results_dir: str, dataset_name: str) -> dict | None:
+    """The stored examples of one dataset: its images and each frame's seed-0 predictions.
+
+    Args:
+        results_dir: the results directory.
+        dataset_name: a dataset of the grid (``"push_block-fixed"``, ...).
+
+    Returns:
+        ``{"images": uint8 (samples, cameras, H, W, 3), "samples", "frames": {frame:
+        {"probabilities", "target" (float in [0, 1]), "prior", "classes"}}}``, or ``None``
+        without images.
+    """
+    from .grid import FRAMES
+
+    path = images_path(results_dir, dataset_name)
+    if not os.path.isfile(path):
+        return None
+    with np.load(path) as f:
+        out = {"images": f["images"], "samples": f["samples"].tolist(), "frames": {}}
+    for frame in FRAMES:
+        p = os.path.join(results_dir, "perception", dataset_name, frame, "seed0-examples.npz")
+        if not os.path.isfile(p):
+            continue
+        with np.load(p) as f:
+            if f["samples"].tolist() != out["samples"]:
+                continue  # made from another split: not the same scenes
+            out["frames"][frame] = {"probabilities": f["probabilities"] / 255.0,
+                                    "target": f["target"] / 255.0, "prior": f["prior"] / 255.0,
+                                    "classes": [str(c) for c in f["classes"]]}
+    return out
