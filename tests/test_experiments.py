@@ -110,10 +110,14 @@ def test_perception_verdicts_need_separate_intervals_and_three_seeds():
     table = tables.perception_table(results)
     row = table["rows"]["a"]
     assert row["verdict"] == "reproduced" and table["claim"] == "reproduced"
+    assert row["why"] == "the world-centric interval is better than ego, ego_forward, whole"
     assert row["p_world_better"] == {"ego": 1.0, "ego_forward": 1.0}
     # on agents, ego beats world: the moving-class verdict says so; the goal is static
-    assert row["moving"] == {"agent": {"world_beats_prior": "reproduced",
-                                       "world_beats_ego": "not reproduced"}}
+    assert list(row["moving"]) == ["agent"]
+    agent = row["moving"]["agent"]
+    assert (agent["world_beats_prior"], agent["world_beats_ego"]) == ("reproduced",
+                                                                      "not reproduced")
+    assert agent["why_ego"] == "ego better than world-centric, whole intervals apart"
     assert table["moving_classes"] == "not reproduced"
     few = tables.perception_table([r for r in results if r["run"]["seed"] < 2])
     assert few["rows"]["a"]["verdict"] == "inconclusive"  # two seeds say nothing
@@ -143,12 +147,17 @@ def test_marl_verdicts_read_shorter_episodes_as_better():
     table = tables.marl_table(results)
     row = table["rows"]["push_block"]
     assert row["verdict"] == "reproduced" and table["claim"] == "reproduced"
+    assert row["why"] == "the world-centric interval is better than ego, ego_forward, whole"
     assert row["cells"]["ego"]["paper_style"]["episodes"] == 3  # successes only
     assert row["cells"]["ego"]["paper_style"]["mean"] == pytest.approx(41.0)
     assert table["rows"]["push_block-fixed"]["verdict"] is None  # a world-only row
     flipped = [dict(r, run=dict(r["run"], frame={"world": "ego", "ego": "world"}.get(
         r["run"]["frame"], r["run"]["frame"]))) for r in results]
-    assert tables.marl_table(flipped)["rows"]["push_block"]["verdict"] == "not reproduced"
+    flipped_row = tables.marl_table(flipped)["rows"]["push_block"]
+    assert flipped_row["verdict"] == "not reproduced"
+    assert flipped_row["why"] == "ego better than world-centric, whole intervals apart"
+    two = tables.marl_table([r for r in results if r["run"]["seed"] < 2])["rows"]["push_block"]
+    assert two["why"] == "seeds below the 3 needed: world 2, ego 2, ego_forward 2"
     assert "push_block (tiny, rotated)" in tables.marl_markdown(table)
     assert row["cells"]["ego"]["delivered"]["iqm"] == pytest.approx(0.5)
 

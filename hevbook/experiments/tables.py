@@ -121,6 +121,38 @@ def _overall(verdicts: list[str]) -> str:
     return "inconclusive"
 
 
+def explain(world: dict | None, others: dict, higher_is_better: bool) -> str:
+    """Why :func:`compare` gives its verdict, in a few words.
+
+    Args:
+        world: the world-centric cell's :func:`interval`.
+        others: ``{name: interval or None}`` of what it is compared with (frames, the prior).
+        higher_is_better: ``True`` for IoU, ``False`` for episode length.
+
+    Returns:
+        A phrase: what is missing, which intervals overlap, or which side wins whole.
+    """
+    cells = {"world": world, **others}
+    missing = [n for n, c in cells.items() if c is None]
+    if missing:
+        return "no runs yet: " + ", ".join(missing)
+    few = [f"{n} {c['n']}" for n, c in cells.items() if c["n"] < MIN_SEEDS]
+    if few:
+        return f"seeds below the {MIN_SEEDS} needed: " + ", ".join(few)
+
+    def better(a, b):
+        return a["low"] > b["high"] if higher_is_better else a["high"] < b["low"]
+
+    verdict = compare(world, list(others.values()), higher_is_better)
+    if verdict == "reproduced":
+        return "the world-centric interval is better than " + ", ".join(others) + ", whole"
+    if verdict == "not reproduced":
+        return ", ".join(n for n, c in others.items() if better(c, world)) + \
+            " better than world-centric, whole intervals apart"
+    return "the world-centric interval overlaps " + ", ".join(
+        n for n, c in others.items() if not better(world, c))
+
+
 def _p_improvement(a: dict | None, b: dict | None, higher_is_better: bool) -> float | None:
     if a is None or b is None:
         return None
@@ -171,6 +203,8 @@ def perception_table(results: list[dict]) -> dict:
         model = {f: c["model"]["iou@0.4"] for f, c in cells.items()}
         others = [model.get(f) for f in FRAMES if f != "world"]
         row["verdict"] = compare(model.get("world"), others, higher_is_better=True)
+        row["why"] = explain(model.get("world"), {f: model.get(f) for f in FRAMES if f != "world"},
+                             True)
         row["p_world_better"] = {f: _p_improvement(model.get("world"), model.get(f), True)
                                  for f in FRAMES if f != "world"}
         moving = [c for c in row["classes"] if c not in STATIC_CLASSES]
@@ -183,7 +217,14 @@ def perception_table(results: list[dict]) -> dict:
             vs_frames = compare(world["model"][key] if world else None,
                                 [cells[f]["model"][key] if f in cells else None
                                  for f in FRAMES if f != "world"], True)
-            row["moving"][c] = {"world_beats_prior": beats_prior, "world_beats_ego": vs_frames}
+            row["moving"][c] = {
+                "world_beats_prior": beats_prior, "world_beats_ego": vs_frames,
+                "why_prior": explain(world["model"][key] if world else None,
+                                     {"the map prior": world["prior"][key] if world else None},
+                                     True),
+                "why_ego": explain(world["model"][key] if world else None,
+                                   {f: cells[f]["model"][key] if f in cells else None
+                                    for f in FRAMES if f != "world"}, True)}
         paper = PAPER_TABLE2.get(row["env"])
         row["paper"] = paper
     return {"rows": rows, "claim": _overall([r["verdict"] for r in rows.values()]),
@@ -244,6 +285,9 @@ def marl_table(results: list[dict]) -> dict:
         others = [length.get(f) for f in FRAMES if f != "world"]
         row["verdict"] = (compare(length.get("world"), others, higher_is_better=False)
                           if row["arena"] != "fixed" else None)
+        row["why"] = (explain(length.get("world"), {f: length.get(f) for f in FRAMES
+                                                    if f != "world"}, False)
+                      if row["arena"] != "fixed" else None)
         row["p_world_better"] = {f: _p_improvement(length.get("world"), length.get(f), False)
                                  for f in FRAMES if f != "world"}
         row["paper"] = PAPER_TABLE3.get(row["env"])
@@ -348,9 +392,10 @@ def perception_markdown(table: dict) -> str:
     lines += ["", f"Claim (world-centric beats both ego frames, pooled): **{table['claim']}**; "
               f"on the moving classes: **{table['moving_classes']}**.", ""]
     for name, row in table["rows"].items():
-        lines.append(f"* {name}: pooled **{row['verdict']}**; " + "; ".join(
-            f"{c}: world beats the map prior **{m['world_beats_prior']}**, beats the ego frames "
-            f"**{m['world_beats_ego']}**" for c, m in row["moving"].items()))
+        lines.append(f"* {name}: pooled **{row['verdict']}** ({row['why']}); " + "; ".join(
+            f"{c}: world beats the map prior **{m['world_beats_prior']}** ({m['why_prior']}), "
+            f"beats the ego frames **{m['world_beats_ego']}** ({m['why_ego']})"
+            for c, m in row["moving"].items()))
     return "\n".join(lines) + "\n"
 
 
@@ -377,10 +422,9 @@ def marl_markdown(table: dict) -> str:
                          f"{_fmt(cell['success'], 1, 2)} | {_fmt(cell['length'])} | "
                          f"{_fmt(cell['delivered'], 1, 2)} | {style} | "
                          f"{paper} | {'-' if p is None else f'{p:.2f}'} |")
-    lines += ["", "Verdicts: " + ", ".join(f"{name}: **{row['verdict']}**"
-                                           for name, row in table["rows"].items()
-                                           if row["verdict"] is not None)
-              + f"; claim: **{table['claim']}**."]
+    lines += ["", f"Claim (world-centric teams finish sooner): **{table['claim']}**.", ""]
+    lines += [f"* {name}: **{row['verdict']}** ({row['why']})"
+              for name, row in table["rows"].items() if row["verdict"] is not None]
     return "\n".join(lines) + "\n"
 
 
