@@ -121,8 +121,8 @@ def _cmd_train_perception(args) -> int:
         data=args.data, target=args.target, out=args.out,
         steps=args.steps if args.steps is not None else profile.perception_steps,
         batch_size=args.batch_size, lr=args.lr, focal_alpha=alpha, val_fraction=args.val_fraction,
-        seed=args.seed, threads=args.threads, checkpoint_every=args.checkpoint_every,
-        max_minutes=args.max_minutes, model=model)
+        seed=args.seed, threads=args.threads, device=args.device,
+        checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes, model=model)
     if args.resume:  # a resumed run keeps its saved config; only these may change
         import json
         import os
@@ -130,7 +130,9 @@ def _cmd_train_perception(args) -> int:
         path = os.path.join(args.out, "config.json")
         if os.path.isfile(path):
             with open(path) as f:
-                saved = PerceptionTrainConfig.from_dict(json.load(f)["train"])
+                values = json.load(f)["train"]
+            values["device"] = args.device  # a run may resume on another machine
+            saved = PerceptionTrainConfig.from_dict(values)
             config = dataclasses.replace(saved, threads=args.threads,
                                          max_minutes=args.max_minutes,
                                          checkpoint_every=args.checkpoint_every)
@@ -315,8 +317,9 @@ def _cmd_experiment(args) -> int:
         result = experiments.execute(args.kind, profile, args.run, work, results,
                                      threads=args.threads, progress=not args.no_progress,
                                      command="hevbook " + " ".join(args.argv))
-        print(f"experiment {args.kind}: {args.run} finished; result in "
-              f"{experiments.runner.result_path(results, experiments.find_run(args.kind, profile, args.run))}")
+        stored = experiments.runner.result_path(
+            results, experiments.find_run(args.kind, profile, args.run))
+        print(f"experiment {args.kind}: {args.run} finished; result in {stored}")
         return 0 if result else 1
     if not args.summary:
         out = experiments.run_grid(args.kind, profile, jobs=args.jobs, only=args.only,
@@ -490,7 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="the run directory")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint, with its saved "
-                   "config (only --threads, --max-minutes and --checkpoint-every apply)")
+                   "config (only --threads, --device, --max-minutes and --checkpoint-every apply)")
     p.add_argument("--steps", type=int, default=None,
                    help="optimiser steps of the whole run (default: the profile's "
                    "perception_steps)")
@@ -510,6 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of episodes held out for validation (default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="initialisation, split and order seed")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--device", default="auto",
+                   help="auto (a CUDA GPU when there is one, else the CPU), cpu, cuda or cuda:N")
     p.add_argument("--checkpoint-every", type=int, default=200,
                    help="steps between checkpoints (default 200)")
     p.add_argument("--max-minutes", type=float, default=None,

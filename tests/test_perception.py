@@ -286,10 +286,29 @@ def test_training_refuses_to_overwrite_or_to_resume_a_changed_run(tiny_dataset, 
     (dict(steps=0), "steps must be a positive integer, got 0"),
     (dict(focal_alpha=2.0), r"alpha must be a number in \[0, 1\] or None"),
     (dict(lr=-1.0), "lr must be a positive number, got -1.0"),
+    (dict(device="gpu"), r"unknown device 'gpu'; allowed: 'auto', 'cpu', 'cuda', 'cuda:N'"),
+    (dict(device="cuda:7"), r"device 'cuda:7' asked for, but this machine has \d+ CUDA"),
 ])
 def test_train_config_rejects_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
         _config("data", "out", **kwargs)
+
+
+def test_a_run_resumes_on_another_device_and_records_where_it_trained(tiny_dataset, tmp_path):
+    from hevbook.perception.train import resolve_device
+
+    quiet = lambda *a: None  # noqa: E731
+    here = resolve_device("auto")
+    assert here.type == ("cuda" if torch.cuda.is_available() else "cpu")
+    train_perception(_config(tiny_dataset, tmp_path / "d", device="cpu"), progress=False,
+                     stop_after=2, log=quiet)
+    done = train_perception(_config(tiny_dataset, tmp_path / "d", device="auto"), resume=True,
+                            progress=False, log=quiet)
+    assert done["complete"]
+    metrics = json.loads((tmp_path / "d" / "metrics.json").read_text())
+    assert metrics["device"] == str(here)
+    weights = torch.load(tmp_path / "d" / "model.pt", weights_only=True)
+    assert all(v.device.type == "cpu" for v in weights.values())  # loads anywhere
 
 
 def test_cli_train_perception(tiny_dataset, tmp_path, capsys):

@@ -81,17 +81,15 @@ def write_examples(run, model, prior, dataset, val_idx, results_dir: str) -> str
     """
     import torch
 
-    from ..perception.train import collate
+    from ..perception.train import collate, model_probabilities
 
     picks = example_indices(val_idx)
-    items = [dataset[i] for i in picks]
-    batch = collate(items)
+    batch = collate([dataset[i] for i in picks])
     was_training = model.training
     model.eval()
     try:
         with torch.no_grad():
-            probabilities = torch.sigmoid(model(batch["images"], batch["intrinsics"],
-                                                batch["rotations"], batch["camera_valid"]))
+            probabilities = model_probabilities(model)(batch).cpu()
     finally:
         model.train(was_training)
 

@@ -193,7 +193,7 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
     from ..data import open_dataset, split_by_episode
     from ..perception import (HEVCVTConfig, MapPrior, PerceptionTrainConfig, empty_probabilities,
                               load_model, train_perception)
-    from ..perception.train import METRICS_NAME, evaluate
+    from ..perception.train import METRICS_NAME, evaluate, resolve_device
 
     _started_commit()
     done = read_result(results_dir, run)
@@ -220,7 +220,7 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
         ds = open_dataset(data, target=run.target)
         classes = ds.manifest["classes"]
         train_idx, val_idx = split_by_episode(ds, config.val_fraction, seed=run.seed)
-        model = load_model(out)
+        model = load_model(out).to(resolve_device("auto"))
         prior = MapPrior.fit(ds, train_idx)
         t0 = time.perf_counter()
         validation = {"model": _iou_row(evaluate(model, ds, val_idx), classes),
@@ -408,6 +408,7 @@ def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1
     from ..marl.evaluate import EVAL_SEED, load_team
     from ..perception import load_model
     from ..perception.closed_loop import evaluate_closed_loop
+    from ..perception.train import resolve_device
 
     _started_commit()
     done = read_result(results_dir, run)
@@ -421,7 +422,8 @@ def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1
     torch.set_num_threads(threads)
     try:
         make, _ = load_team(os.path.join(work_dir, run.team.id))
-        model = load_model(os.path.join(work_dir, run.perception.id))
+        model = load_model(os.path.join(work_dir, run.perception.id)).to(
+            resolve_device("auto"))
         data = os.path.join(work_dir, "data", run.perception.dataset.name)
         classes = open_dataset(data).manifest["classes"]
         env = hevbook.make_env(run.team.env, frame="world", preset=run.team.preset,

@@ -182,9 +182,11 @@ class ClosedLoopTeam:
     def predict_map(self) -> np.ndarray:
         """The thresholded map of the current scene, ``(classes, H, W)`` uint8."""
         images, valid = self.camera_images()
+        device = next(self.model.parameters()).device
         with torch.no_grad():
-            p = torch.sigmoid(self.model(images, self.intrinsics, self.rotations, valid))[0]
-        return (p.numpy() > self.threshold).astype(np.uint8)
+            p = torch.sigmoid(self.model(images.to(device), self.intrinsics.to(device),
+                                         self.rotations.to(device), valid.to(device)))[0]
+        return (p.cpu().numpy() > self.threshold).astype(np.uint8)
 
     def __call__(self, env, observations):
         occupancy = self.predict_map() if self.variant == "predicted" else None

@@ -43,7 +43,7 @@ from .model import HEVCVT, HEVCVTConfig
 CONFIG_NAME, CHECKPOINT_NAME, MODEL_NAME = "config.json", "checkpoint.pt", "model.pt"
 HISTORY_NAME, METRICS_NAME = "history.json", "metrics.json"
 #: fields that may change when a run is resumed (they do not change what is computed).
-RESUMABLE_CHANGES = ("threads", "max_minutes", "checkpoint_every")
+RESUMABLE_CHANGES = ("threads", "max_minutes", "checkpoint_every", "device")
 
 
 @dataclass
@@ -68,6 +68,8 @@ class PerceptionTrainConfig:
         val_batch_size: samples per validation batch.
         seed: initialisation, split and data order.
         threads: torch threads (``torch.set_num_threads``).
+        device: where the model trains: ``"auto"`` (a CUDA GPU when there is one, else the
+            CPU), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``; a run may resume on another.
         checkpoint_every: steps between checkpoints.
         max_minutes: stop this invocation (checkpointed, resumable) after so many minutes of
             training; ``None`` for no limit.
@@ -92,6 +94,7 @@ class PerceptionTrainConfig:
     val_batch_size: int = 16
     seed: int = 0
     threads: int = 1
+    device: str = "auto"
     checkpoint_every: int = 200
     max_minutes: float | None = None
     model: HEVCVTConfig = field(default_factory=HEVCVTConfig)
@@ -120,6 +123,7 @@ class PerceptionTrainConfig:
                                              or self.max_minutes <= 0):
             raise ValueError(f"max_minutes must be a positive number or None, got "
                              f"{self.max_minutes!r}")
+        resolve_device(self.device)  # a bad or unavailable device fails now
         # the loss checks gamma and alpha; check them now rather than at the first step
         sigmoid_focal_loss(torch.zeros(1), torch.zeros(1), self.focal_gamma, self.focal_alpha)
 
@@ -154,6 +158,47 @@ class PerceptionTrainConfig:
         return cls(**values)
 
 
+def resolve_device(device: str) -> torch.device:
+    """The torch device a name asks for.
+
+    Args:
+        device: ``"auto"`` (a CUDA GPU when there is one, else the CPU), ``"cpu"``, ``"cuda"``
+            or ``"cuda:N"``.
+
+    Returns:
+        The :class:`torch.device`.
+
+    Raises:
+        ValueError: for another name, or a CUDA device this machine does not have.
+    """
+    if not isinstance(device, str) or not (device in ("auto", "cpu", "cuda") or (
+            device.startswith("cuda:") and device[5:].isdigit())):
+        raise ValueError(f"unknown device {device!r}; allowed: 'auto', 'cpu', 'cuda', 'cuda:N'")
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device != "cpu":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        index = int(device[5:]) if ":" in device else 0
+        if index >= count:
+            raise ValueError(f"device {device!r} asked for, but this machine has {count} CUDA "
+                             f"device(s)")
+    return torch.device(device)
+
+
+def to_device(batch: dict, device) -> dict:
+    """A batch of :func:`collate` with its tensors on ``device``.
+
+    Args:
+        batch: from :func:`collate`.
+        device: a :class:`torch.device` or its name.
+
+    Returns:
+        A new dict (the same tensors where they already are there).
+    """
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v
+            for k, v in batch.items()}
+
+
 def collate(items: list[dict]) -> dict:
     """Stack dataset items into a batch.
 
@@ -182,8 +227,9 @@ def model_probabilities(model: HEVCVT):
         ``predict(batch) -> probabilities``.
     """
     def predict(batch):
-        return torch.sigmoid(model(batch["images"], batch["intrinsics"], batch["rotations"],
-                                   batch["camera_valid"]))
+        b = to_device(batch, next(model.parameters()).device)
+        return torch.sigmoid(model(b["images"], b["intrinsics"], b["rotations"],
+                                   b["camera_valid"]))
     predict.model = model
     return predict
 
@@ -342,7 +388,8 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
         from ..profiles import seed_everything
 
         seed_everything(config.seed)
-        model = build_model(config, dataset.manifest)
+        device = resolve_device(config.device)
+        model = build_model(config, dataset.manifest).to(device)
         if resume:
             with open(config_path) as f:
                 _check_resume(config, json.load(f)["train"])
@@ -370,7 +417,7 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
             _save_json(config_path, saved)
         log(f"train-perception: {saved['dataset']['env']} {config.target} frame, "
             f"{len(train_idx)} training / {len(val_idx)} validation samples, "
-            f"{saved['parameters']:,} parameters, {config.threads} threads"
+            f"{saved['parameters']:,} parameters, {config.threads} threads, on {device}"
             + (f", resuming at step {step}" if step else ""))
         log(json.dumps(saved["train"]))
 
@@ -413,8 +460,8 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
                         stopped = True
                         break
                     t0 = time.perf_counter()
-                    batch = collate([dataset[i] for i in
-                                     order[b * config.batch_size:(b + 1) * config.batch_size]])
+                    batch = to_device(collate([dataset[i] for i in order[
+                        b * config.batch_size:(b + 1) * config.batch_size]]), device)
                     logits = model(batch["images"], batch["intrinsics"], batch["rotations"],
                                    batch["camera_valid"])
                     loss = sigmoid_focal_loss(logits, batch["target"], config.focal_gamma,
@@ -451,10 +498,12 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
                   "metrics": history["validation"][-1] if history["validation"] else None,
                   "elapsed_s": elapsed, "parameters": saved["parameters"], "out": out}
         if complete:
-            _save_torch(os.path.join(out, MODEL_NAME), model.state_dict())
+            _save_torch(os.path.join(out, MODEL_NAME),
+                        {k: v.cpu() for k, v in model.state_dict().items()})
             _save_json(os.path.join(out, METRICS_NAME), {
                 "validation": result["metrics"], "steps": step, "train_seconds": elapsed,
-                "threads": config.threads, "parameters": saved["parameters"],
+                "threads": config.threads, "device": str(device),
+                "parameters": saved["parameters"],
                 "samples_per_s": step * config.batch_size / elapsed if elapsed else None})
             m = result["metrics"]
             log(f"train-perception: {step} steps in {elapsed / 60:.1f} min of training, val "
