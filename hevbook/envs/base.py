@@ -155,7 +155,8 @@ class ArenaEnv(ParallelEnv):
 
     NAME = "arena"
     #: event names (``infos[agent]["events"]``) that count as one object delivered: a block in
-    #: the goal, a puck placed, the key through the door; see :meth:`count_deliveries`.
+    #: the goal, a puck placed, the key through the door; see
+    #: :meth:`~hevbook.envs.base.ArenaEnv.count_deliveries`.
     DELIVERY_EVENTS: tuple[str, ...] = ()
     OPTIONS: dict[str, Option] = {}
     PRESETS: dict[str, dict] = {}

@@ -439,7 +439,7 @@ _COST = {"perception_step_s": {"push_block": 0.315, "dungeon_escape": 0.315,
 
 def training_cost(run) -> float:
     """The estimated training seconds of one perception or MARL run (one thread, beside one
-    other run on this project's 2-core machine), from :data:`_COST`.
+    other run on this project's 2-core machine), from the measured costs in ``_COST``.
 
     Args:
         run: a :class:`PerceptionRun` or :class:`MarlRun`.
