@@ -352,7 +352,7 @@ class DungeonEscapeEnv(ArenaEnv):
         """
         if not self.shaping or self.success:
             return self.shaping if self.success else 0.0
-        live = sorted(self._agent_of_shape.values())
+        live = list(self._agent_of_shape.values())
         if not live:
             return 0.0
         if self._dragon is not None:

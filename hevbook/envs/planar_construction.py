@@ -502,16 +502,16 @@ class PlanarConstructionEnv(ArenaEnv):
     def _resolve_events(self):
         events = []
         waiting = np.flatnonzero(~self.placed)
+        distance = self._target_distances(self.puck_positions()) if waiting.size else None
         if waiting.size:
-            d2 = ((self.puck_positions()[waiting, None, :] - self.targets[None]) ** 2).sum(-1)
-            newly = waiting[d2.min(axis=1) <= self.distance_threshold ** 2]
+            newly = waiting[distance[waiting] <= self.distance_threshold]
             if newly.size:
                 self.placed = self.placed.copy()
                 self.placed[newly] = True
                 events = ["puck_placed"] * int(newly.size)
         reward = PLACEMENT_REWARD / self.n_pucks * len(events)
         if self.shaping:
-            potential = self.shaping_potential()
+            potential = self._potential_of(distance)
             reward += potential - self._potential
             self._potential = potential
         self.success = bool(self.placed.all())
@@ -544,10 +544,18 @@ class PlanarConstructionEnv(ArenaEnv):
         if not self.shaping:
             return 0.0
         pucks = self.puck_positions() if pucks is None else np.asarray(pucks, float)
-        waiting = ~self.placed
-        d2 = ((pucks[waiting, None, :] - self.targets[None]) ** 2).sum(-1)
-        gap = np.maximum(np.sqrt(d2.min(axis=1)) - self.distance_threshold, 0.0) \
-            if waiting.any() else np.zeros(0)
+        return self._potential_of(self._target_distances(pucks))
+
+    def _target_distances(self, pucks) -> np.ndarray:
+        """Each puck's distance to its nearest target point, ``(n_pucks,)``."""
+        d2 = ((pucks[:, None, :] - self.targets[None]) ** 2).sum(-1)
+        return np.sqrt(d2.min(axis=1))
+
+    def _potential_of(self, distance) -> float:
+        """:meth:`shaping_potential` from the pucks' target distances (``None``: all placed)."""
+        if not self.shaping or distance is None or self.placed.all():
+            return 0.0
+        gap = np.maximum(distance[~self.placed] - self.distance_threshold, 0.0)
         return float(-self.shaping * PLACEMENT_REWARD / self.n_pucks
                      * gap.sum() / SHAPING_DISTANCE)
 

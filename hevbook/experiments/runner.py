@@ -117,6 +117,11 @@ def _file_lock(path: str):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def dataset_dir(work_dir: str, spec) -> str:
+    """Where a grid's dataset is recorded: ``WORK/data/NAME``."""
+    return os.path.join(work_dir, "data", spec.name)
+
+
 def ensure_dataset(spec, work_dir: str, progress: bool = False) -> str:
     """Record a grid's dataset unless it is complete already (resuming a partial recording).
 
@@ -131,7 +136,7 @@ def ensure_dataset(spec, work_dir: str, progress: bool = False) -> str:
     from ..data import record_dataset
     from ..data.format import MANIFEST_NAME, read_manifest
 
-    path = os.path.join(work_dir, "data", spec.name)
+    path = dataset_dir(work_dir, spec)
     with _file_lock(path + ".lock"):
         manifest = os.path.join(path, MANIFEST_NAME)
         if os.path.isfile(manifest) and read_manifest(path).get("complete"):
@@ -284,10 +289,10 @@ def write_missing_examples(profile: str, work_dir: str, results_dir: str,
                     or os.path.isfile(examples_path(results_dir, run))
                     or not os.path.isfile(os.path.join(out, METRICS_NAME))):
                 continue
-            ds = open_dataset(os.path.join(work_dir, "data", run.dataset.name),
-                              target=run.target)
-            fraction = PerceptionTrainConfig.__dataclass_fields__["val_fraction"].default
-            train_idx, val_idx = split_by_episode(ds, fraction, seed=run.seed)
+            ds = open_dataset(dataset_dir(work_dir, run.dataset), target=run.target)
+            # the split execute_perception used: the config's default validation share
+            train_idx, val_idx = split_by_episode(ds, PerceptionTrainConfig.val_fraction,
+                                                  seed=run.seed)
             written.append(write_examples(run, load_model(out), MapPrior.fit(ds, train_idx), ds,
                                           val_idx, results_dir))
     finally:
@@ -424,7 +429,7 @@ def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1
         make, _ = load_team(os.path.join(work_dir, run.team.id))
         model = load_model(os.path.join(work_dir, run.perception.id)).to(
             resolve_device("auto"))
-        data = os.path.join(work_dir, "data", run.perception.dataset.name)
+        data = dataset_dir(work_dir, run.perception.dataset)
         classes = open_dataset(data).manifest["classes"]
         env = hevbook.make_env(run.team.env, frame="world", preset=run.team.preset,
                                **run.team.env_options())
