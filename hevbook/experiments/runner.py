@@ -118,7 +118,15 @@ def _file_lock(path: str):
 
 
 def dataset_dir(work_dir: str, spec) -> str:
-    """Where a grid's dataset is recorded: ``WORK/data/NAME``."""
+    """Where a grid's dataset is recorded: ``WORK/data/NAME``.
+
+    Args:
+        work_dir: the work directory.
+        spec: the :class:`~hevbook.experiments.grid.DatasetSpec`.
+
+    Returns:
+        The dataset directory.
+    """
     return os.path.join(work_dir, "data", spec.name)
 
 
