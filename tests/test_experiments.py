@@ -233,6 +233,32 @@ def test_a_perception_run_records_trains_and_scores_against_both_baselines(tmp_p
         examples.example_indices([1, 2])
 
 
+def test_scene_dependence_tells_a_model_that_reads_its_scene_from_one_that_does_not():
+    from hevbook.experiments.examples import scene_dependence
+
+    rng = np.random.default_rng(0)
+    target = (rng.random((3, 2, 8, 8)) < 0.2).astype(float)
+    target[:, 1] = 0.0
+    target[:, 1, :, -2:] = 1.0  # the same strip in every scene
+    reads = scene_dependence({"probabilities": 0.8 * target + 0.1, "target": target,
+                              "classes": ["agent", "goal"]})
+    assert reads["agent"]["own"] == pytest.approx(1.0)
+    assert reads["agent"]["other"] < 0.5
+    assert reads["goal"]["own"] == reads["goal"]["other"] == pytest.approx(1.0)
+    same = np.broadcast_to(target.mean(0), target.shape)  # one map whatever the scene
+    blind = scene_dependence({"probabilities": same, "target": target,
+                              "classes": ["agent", "goal"]})
+    assert abs(blind["agent"]["own"] - blind["agent"]["other"]) < 0.1
+    assert np.isnan(scene_dependence({"probabilities": np.zeros_like(target), "target": target,
+                                      "classes": ["agent", "goal"]})["agent"]["own"])
+    with pytest.raises(ValueError, match="at least 2 examples, got 1"):
+        scene_dependence({"probabilities": target[:1], "target": target[:1],
+                          "classes": ["agent", "goal"]})
+    with pytest.raises(ValueError, match="must both be"):
+        scene_dependence({"probabilities": target[:, :1], "target": target,
+                          "classes": ["agent", "goal"]})
+
+
 def test_a_closed_loop_run_trains_its_team_and_model_once_and_plays_three_variants(tmp_path):
     work, results = str(tmp_path / "work"), str(tmp_path / "results")
     run = experiments.find_run("loop", "ci", "loop/push_block/seed0")

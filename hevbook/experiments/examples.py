@@ -142,6 +142,45 @@ def add_cameras_per_agent(results_dir: str, dataset_name: str, cameras_per_agent
     return True
 
 
+def scene_dependence(cell: dict) -> dict[str, dict[str, float]]:
+    """How much one frame's predictions depend on their scene, class by class: the mean
+    correlation (over the map's cells) of each example's predicted probabilities with the truth
+    of its own scene, and with the truths of the other examples' scenes. A model that predicts
+    the same map whatever its cameras show scores the same on both; one that reads its scene
+    scores higher on its own.
+
+    Args:
+        cell: one frame of :func:`read_examples`' ``"frames"``: ``"probabilities"`` and
+            ``"target"`` of shape ``(samples, classes, h, w)`` and its ``"classes"``.
+
+    Returns:
+        ``{class: {"own": float, "other": float}}``; NaN where a map has one value everywhere
+        (no correlation is defined).
+
+    Raises:
+        ValueError: for fewer than 2 examples, or predictions and truths of other shapes.
+    """
+    p, t = np.asarray(cell["probabilities"], float), np.asarray(cell["target"], float)
+    if p.shape != t.shape or p.ndim != 4 or p.shape[1] != len(cell["classes"]):
+        raise ValueError(f"probabilities {p.shape} and target {t.shape} must both be (samples, "
+                         f"{len(cell['classes'])} classes, h, w)")
+    n = p.shape[0]
+    if n < 2:
+        raise ValueError(f"scene dependence needs at least 2 examples, got {n}")
+
+    def corr(a, b):
+        a, b = a.ravel() - a.mean(), b.ravel() - b.mean()
+        denominator = np.sqrt((a * a).sum() * (b * b).sum())
+        return float((a * b).sum() / denominator) if denominator > 0 else float("nan")
+
+    out = {}
+    for c, name in enumerate(cell["classes"]):
+        own = [corr(p[k, c], t[k, c]) for k in range(n)]
+        other = [corr(p[k, c], t[j, c]) for k in range(n) for j in range(n) if j != k]
+        out[str(name)] = {"own": float(np.mean(own)), "other": float(np.mean(other))}
+    return out
+
+
 def read_examples(results_dir: str, dataset_name: str) -> dict | None:
     """The stored examples of one dataset: its images and each frame's seed-0 predictions.
 
