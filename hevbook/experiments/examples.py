@@ -150,7 +150,8 @@ def scene_dependence(cell: dict) -> dict[str, dict[str, float]]:
     scores higher on its own.
 
     Args:
-        cell: one frame of :func:`read_examples`' ``"frames"``: ``"probabilities"`` and
+        cell: one frame of the ``"frames"`` of
+            :func:`~hevbook.experiments.examples.read_examples`: ``"probabilities"`` and
             ``"target"`` of shape ``(samples, classes, h, w)`` and its ``"classes"``.
 
     Returns:
