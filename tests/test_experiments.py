@@ -216,19 +216,6 @@ def test_a_perception_run_records_trains_and_scores_against_both_baselines(tmp_p
     assert shown["cameras_per_agent"] == 1
     # the backfill has nothing left to write; a run of another seed writes none
     assert experiments.runner.write_missing_examples("ci", work, results) == []
-    # images stored before they named their cameras per agent get the value from the manifest
-    images = examples.images_path(results, "planar_construction")
-    with np.load(images) as f:
-        arrays = {k: f[k] for k in f.files if k != "cameras_per_agent"}
-    np.savez_compressed(images, **arrays)
-    assert examples.read_examples(results, "planar_construction")["cameras_per_agent"] is None
-    assert experiments.runner.write_missing_examples("ci", work, results) == [images]
-    assert examples.read_examples(results, "planar_construction")["cameras_per_agent"] == 1
-    with pytest.raises(ValueError, match="stores cameras_per_agent 1, not 2"):
-        examples.add_cameras_per_agent(results, "planar_construction", 2)
-    with pytest.raises(ValueError, match="positive divisor of the 6 cameras"):
-        examples.add_cameras_per_agent(results, "planar_construction", 4)
-    assert not examples.add_cameras_per_agent(results, "planar_construction", 1)
     with pytest.raises(ValueError, match="at least 3 validation samples"):
         examples.example_indices([1, 2])
 

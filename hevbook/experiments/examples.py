@@ -108,40 +108,6 @@ def write_examples(run, model, prior, dataset, val_idx, results_dir: str) -> str
     return path
 
 
-def add_cameras_per_agent(results_dir: str, dataset_name: str, cameras_per_agent: int) -> bool:
-    """Add ``cameras_per_agent`` to a dataset's example images written before they stored it.
-
-    Args:
-        results_dir: the results directory.
-        dataset_name: a dataset of the grid.
-        cameras_per_agent: its manifest's ``cameras_per_agent``.
-
-    Returns:
-        Whether the file was rewritten (``False`` without a file, or when it has the value).
-
-    Raises:
-        ValueError: for a ``cameras_per_agent`` that does not divide the images' cameras, or one
-            that differs from the value stored.
-    """
-    path = images_path(results_dir, dataset_name)
-    if not os.path.isfile(path):
-        return False
-    with np.load(path) as f:
-        arrays = {k: f[k] for k in f.files}
-    n = arrays["images"].shape[1]
-    if isinstance(cameras_per_agent, bool) or not isinstance(cameras_per_agent, int) \
-            or cameras_per_agent < 1 or n % cameras_per_agent:
-        raise ValueError(f"cameras_per_agent must be a positive divisor of the {n} cameras of "
-                         f"{path}, got {cameras_per_agent!r}")
-    if "cameras_per_agent" in arrays:
-        if int(arrays["cameras_per_agent"]) != cameras_per_agent:
-            raise ValueError(f"{path} stores cameras_per_agent "
-                             f"{int(arrays['cameras_per_agent'])}, not {cameras_per_agent}")
-        return False
-    _save_npz(path, **arrays, cameras_per_agent=np.int64(cameras_per_agent))
-    return True
-
-
 def scene_dependence(cell: dict) -> dict[str, dict[str, float]]:
     """How much one frame's predictions depend on their scene, class by class: the mean
     correlation (over the map's cells) of each example's predicted probabilities with the truth
@@ -190,8 +156,8 @@ def read_examples(results_dir: str, dataset_name: str) -> dict | None:
         dataset_name: a dataset of the grid (``"push_block-fixed"``, ...).
 
     Returns:
-        ``{"images": uint8 (samples, cameras, H, W, 3), "samples", "cameras_per_agent" (``None``
-        in files written before it was stored), "frames": {frame:
+        ``{"images": uint8 (samples, cameras, H, W, 3), "samples", "cameras_per_agent",
+        "frames": {frame:
         {"probabilities", "target" (float in [0, 1]), "prior", "classes"}}}``, or ``None``
         without images.
     """
@@ -202,8 +168,7 @@ def read_examples(results_dir: str, dataset_name: str) -> dict | None:
         return None
     with np.load(path) as f:
         out = {"images": f["images"], "samples": f["samples"].tolist(), "frames": {},
-               "cameras_per_agent": (int(f["cameras_per_agent"])
-                                     if "cameras_per_agent" in f.files else None)}
+               "cameras_per_agent": int(f["cameras_per_agent"])}
     for frame in FRAMES:
         p = os.path.join(results_dir, "perception", dataset_name, frame, "seed0-examples.npz")
         if not os.path.isfile(p):

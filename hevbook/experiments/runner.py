@@ -267,8 +267,7 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
 def write_missing_examples(profile: str, work_dir: str, results_dir: str,
                            only: str | None = None, threads: int = 1) -> list[str]:
     """Write the qualitative examples (:mod:`~hevbook.experiments.examples`) of every finished
-    seed-0 perception run that has none yet and whose model is still in the work directory (and
-    add ``cameras_per_agent`` to example images stored without it).
+    seed-0 perception run that has none yet and whose model is still in the work directory.
 
     Args:
         profile: the grid's profile.
@@ -285,7 +284,7 @@ def write_missing_examples(profile: str, work_dir: str, results_dir: str,
     from ..data import open_dataset, split_by_episode
     from ..perception import MapPrior, load_model
     from ..perception.train import METRICS_NAME, PerceptionTrainConfig
-    from .examples import add_cameras_per_agent, examples_path, images_path, write_examples
+    from .examples import examples_path, write_examples
     from .grid import grid
 
     written = []
@@ -293,12 +292,6 @@ def write_missing_examples(profile: str, work_dir: str, results_dir: str,
     torch.set_num_threads(threads)
     try:
         for run in grid("perception", profile, only):
-            manifest = os.path.join(dataset_dir(work_dir, run.dataset), "manifest.json")
-            if os.path.isfile(manifest):  # example images written before they said this
-                with open(manifest) as f:
-                    cameras_per_agent = int(json.load(f)["cameras_per_agent"])
-                if add_cameras_per_agent(results_dir, run.dataset.name, cameras_per_agent):
-                    written.append(images_path(results_dir, run.dataset.name))
             out = os.path.join(work_dir, run.id)
             if (run.seed != 0 or read_result(results_dir, run) is None
                     or os.path.isfile(examples_path(results_dir, run))
