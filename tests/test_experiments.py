@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ from hevbook import experiments
 from hevbook.cli import main
 from hevbook.experiments import tables
 from hevbook.experiments.grid import ENV_ORDER, LOOP_ENVS
+from hevbook.experiments.runner import execute_marl
 
 
 @pytest.mark.parametrize("profile", ["ci", "book", "paper"])
@@ -262,6 +264,30 @@ def test_a_closed_loop_run_trains_its_team_and_model_once_and_plays_three_varian
     assert "perception" not in os.listdir(results)
     table = tables.loop_table(tables.load_results(results, "loop"))
     assert table["rows"]["push_block"]["length_cost"]["n"] == 1
+    assert not out["team"]["retrained"] and not out["model"]["retrained"]
+    assert out["retrain_seconds"] == 0
+
+
+def test_a_closed_loop_run_trains_again_what_the_work_directory_lost(tmp_path):
+    work, results = tmp_path / "work", tmp_path / "results"
+    run = experiments.find_run("loop", "ci", "loop/push_block/seed0")
+    experiments.execute("loop", "ci", run.id, str(work), str(results))
+    stored = {p: p.read_bytes() for p in results.rglob("*.json") if "table" not in p.name}
+    # a new machine: the results came along, the work directory (teams, models) did not
+    shutil.rmtree(work)
+    (results / (run.id + ".json")).unlink()
+    out = experiments.execute("loop", "ci", run.id, str(work), str(results))
+    assert out["team"]["retrained"] and out["model"]["retrained"]
+    assert out["retrain_seconds"] > 0
+    assert (work / run.team.id / "checkpoint.pt").is_file()
+    for path, data in stored.items():  # the team's and the model's stored results stand
+        if path.name != "seed0.json" or "loop/" not in str(path.relative_to(results)):
+            assert path.read_bytes() == data, path
+    # the seeded team trained again plays its stored evaluation episodes again
+    team = json.loads((results / (run.team.id + ".json")).read_text())
+    assert out["team"]["summary"] == team["summary"]
+    # nothing to train again while the work directory holds both
+    assert not execute_marl(run.team, str(work), str(results), need_team=True).get("retrained")
 
 
 def test_the_command_lists_runs_estimates_and_refuses_bad_input(tmp_path, capsys):

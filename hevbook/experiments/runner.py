@@ -182,7 +182,8 @@ def _iou_row(metrics: dict, classes) -> dict:
 
 
 def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, threads: int = 1,
-                       progress: bool = False, command: str | None = None) -> dict:
+                       progress: bool = False, command: str | None = None,
+                       need_model: bool = False) -> dict:
     """Record (if needed), train, evaluate and store one perception run.
 
     The model is compared on the same validation episodes with the two trivial baselines of
@@ -197,9 +198,13 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
         threads: torch threads.
         progress: show progress bars.
         command: the command line to record in the result.
+        need_model: the caller loads the model from the work directory. If the result is stored
+            but the work directory lost the model (another machine, a cleaned work directory),
+            train it again from the same seed and evaluate it; the stored result stays as it was.
 
     Returns:
-        The stored result.
+        The stored result; with ``need_model`` and a model trained again, the fresh evaluation
+        instead, with ``retrained: True``.
     """
     import torch
 
@@ -210,11 +215,12 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
 
     _started_commit()
     done = read_result(results_dir, run)
-    if done is not None:
+    out = os.path.join(work_dir, run.id)
+    if done is not None and not (need_model
+                                 and not os.path.isfile(os.path.join(out, METRICS_NAME))):
         return done
     data = ensure_dataset(run.dataset, work_dir, progress=progress)
     heldout = ensure_dataset(run.heldout, work_dir, progress=progress) if run.heldout else None
-    out = os.path.join(work_dir, run.id)
     config = PerceptionTrainConfig(
         data=data, target=run.target, out=out, steps=run.steps, batch_size=run.batch_size,
         seed=run.seed, threads=threads, checkpoint_every=100,
@@ -241,7 +247,7 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
                       "empty": _iou_row(evaluate(empty_probabilities, ds, val_idx), classes),
                       "samples": len(val_idx),
                       "episodes": len(set(ds.episode_of_sample[val_idx].tolist()))}
-        if run.seed == 0:  # a few qualitative predictions, small enough to commit
+        if run.seed == 0 and done is None:  # a few qualitative predictions, small to commit
             from .examples import write_examples
 
             write_examples(run, model, prior, ds, val_idx, results_dir)
@@ -260,6 +266,8 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
                          "threads": trained["threads"], "parameters": trained["parameters"],
                          "train_samples": len(train_idx)},
                   eval_seconds=eval_seconds)
+    if done is not None:
+        return _plain(dict(result, retrained=True))
     _write_json(result_path(results_dir, run), result)
     return _plain(result)
 
@@ -322,7 +330,8 @@ def _curve(log: dict, points: int = 100) -> dict:
 
 
 def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1,
-                 progress: bool = False, command: str | None = None) -> dict:
+                 progress: bool = False, command: str | None = None,
+                 need_team: bool = False) -> dict:
     """Train (resuming), evaluate and store one MARL run: MA-POCA on the run's preset, then
     ``eval_episodes`` episodes from the evaluation seed, sampling actions.
 
@@ -333,22 +342,33 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
         threads: torch threads.
         progress: show a progress bar.
         command: the command line to record in the result.
+        need_team: the caller loads the team from the work directory. If the result is stored
+            but the work directory lost the team, train it again from the same seed and
+            evaluate it; the stored result stays as it was.
 
     Returns:
-        The stored result.
+        The stored result; with ``need_team`` and a team trained again, the fresh evaluation
+        instead, with ``retrained: True``.
     """
     from ..marl.poca import CHECKPOINT, POCAConfig, train_poca
 
     _started_commit()
-    done = read_result(results_dir, run)
+    out = os.path.join(work_dir, run.id)
+
+    def stored():
+        done = read_result(results_dir, run)
+        if done is None or (need_team and not _team_complete(out, run.steps)):
+            return None
+        return done
+
+    done = stored()
     if done is not None:
         return done
-    out = os.path.join(work_dir, run.id)
     config = POCAConfig(env=run.env, frame=run.frame, preset=run.preset,
                         env_options=run.env_options(), seed=run.seed, threads=threads,
                         **dict(run.settings))
     with _file_lock(out + ".lock"):  # a closed-loop run may ask for the same team
-        done = read_result(results_dir, run)
+        done = stored()
         if done is not None:
             return done
         resume = os.path.isfile(os.path.join(out, CHECKPOINT))
@@ -361,10 +381,22 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
         if row.get("agent_steps", 0) < run.steps:
             raise RuntimeError(f"{run.id}: training stopped at {row.get('agent_steps')} "
                                f"agent steps")
-        return _evaluate_marl(run, out, row, results_dir, threads, command)
+        return _evaluate_marl(run, out, row, results_dir, threads, command,
+                              write=read_result(results_dir, run) is None)
 
 
-def _evaluate_marl(run, out, row, results_dir, threads, command):
+def _team_complete(out: str, steps: int) -> bool:
+    """Whether the work directory ``out`` holds a team trained for ``steps`` agent steps."""
+    from ..marl.plots import read_log
+    from ..marl.poca import CHECKPOINT
+
+    if not all(os.path.isfile(os.path.join(out, name)) for name in (CHECKPOINT, "log.csv")):
+        return False
+    log = read_log(out)
+    return bool(log.get("agent_steps")) and int(log["agent_steps"][-1]) >= steps
+
+
+def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
     import hevbook
 
     from ..marl.evaluate import EVAL_SEED, evaluate_policy_factory, load_team
@@ -384,6 +416,8 @@ def _evaluate_marl(run, out, row, results_dir, threads, command):
                   train={"agent_steps": int(row["agent_steps"]), "seconds": train_seconds,
                          "threads": threads, "curve": _curve(log)},
                   eval_seconds=eval_seconds)
+    if not write:
+        return _plain(dict(result, retrained=True))
     _write_json(result_path(results_dir, run), result)
     return _plain(result)
 
@@ -399,8 +433,9 @@ def loop_models_dir(results_dir: str) -> str:
 
 def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1,
                  progress: bool = False, command: str | None = None) -> dict:
-    """Train what a closed-loop run needs (its team, its model; each only once), then play the
-    same evaluation episodes with ground-truth grids, with HEV-CVT's predicted map and with the
+    """Train what a closed-loop run needs (its team, its model; each only once, and again only
+    where the work directory lost it: the result then says ``retrained`` and records the time
+    in ``retrain_seconds``), then play the same evaluation episodes with ground-truth grids, with HEV-CVT's predicted map and with the
     predicted channels left empty (:func:`hevbook.perception.closed_loop.evaluate_closed_loop`).
 
     Args:
@@ -428,9 +463,13 @@ def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1
     if done is not None:
         return done
     team_result = execute_marl(run.team, work_dir, results_dir, threads=threads,
-                               progress=progress)
+                               progress=progress, need_team=True)
     model_result = execute_perception(run.perception, work_dir, loop_models_dir(results_dir),
-                                      threads=threads, progress=progress)
+                                      threads=threads, progress=progress, need_model=True)
+    # what was trained again because the work directory had lost it (its stored result stands)
+    retrained = {name: r["train"]["seconds"] or 0.0
+                 for name, r in (("team", team_result), ("model", model_result))
+                 if r.get("retrained")}
     threads_before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -451,9 +490,11 @@ def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1
                   variants={v: {"summary": r["summary"], "episodes": r["episodes"],
                                 **({"map_iou": r["map_iou"]} if "map_iou" in r else {})}
                             for v, r in played.items()},
-                  model={"id": run.perception.id, "validation": model_result["validation"]},
-                  team={"id": run.team.id, "summary": team_result["summary"]},
-                  eval_seconds=eval_seconds)
+                  model={"id": run.perception.id, "validation": model_result["validation"],
+                         "retrained": "model" in retrained},
+                  team={"id": run.team.id, "summary": team_result["summary"],
+                        "retrained": "team" in retrained},
+                  eval_seconds=eval_seconds, retrain_seconds=sum(retrained.values()))
     _write_json(result_path(results_dir, run), result)
     return _plain(result)
 
