@@ -11,7 +11,7 @@ from hevbook import experiments
 from hevbook.cli import main
 from hevbook.experiments import tables
 from hevbook.experiments.grid import ENV_ORDER, LOOP_ENVS
-from hevbook.experiments.runner import execute_marl
+from hevbook.experiments.runner import _team_complete, execute_marl
 
 
 @pytest.mark.parametrize("profile", ["ci", "book", "paper"])
@@ -288,6 +288,17 @@ def test_a_closed_loop_run_trains_again_what_the_work_directory_lost(tmp_path):
     assert out["team"]["summary"] == team["summary"]
     # nothing to train again while the work directory holds both
     assert not execute_marl(run.team, str(work), str(results), need_team=True).get("retrained")
+
+
+def test_a_team_is_complete_only_with_its_checkpoint_and_all_its_steps_logged(tmp_path):
+    assert not _team_complete(str(tmp_path), 100)
+    (tmp_path / "log.csv").write_text("update,agent_steps\n1,60\n2,120\n")
+    assert not _team_complete(str(tmp_path), 100)  # no checkpoint
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    assert _team_complete(str(tmp_path), 100) and _team_complete(str(tmp_path), 120)
+    assert not _team_complete(str(tmp_path), 121)
+    (tmp_path / "log.csv").write_text("update,agent_steps\n")
+    assert not _team_complete(str(tmp_path), 100)
 
 
 def test_the_command_lists_runs_estimates_and_refuses_bad_input(tmp_path, capsys):

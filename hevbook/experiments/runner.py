@@ -393,7 +393,8 @@ def _team_complete(out: str, steps: int) -> bool:
     if not all(os.path.isfile(os.path.join(out, name)) for name in (CHECKPOINT, "log.csv")):
         return False
     log = read_log(out)
-    return bool(log.get("agent_steps")) and int(log["agent_steps"][-1]) >= steps
+    done = log.get("agent_steps", ())
+    return len(done) > 0 and int(done[-1]) >= steps
 
 
 def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
