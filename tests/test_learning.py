@@ -4,7 +4,10 @@ constant policy by a clear margin on fixed evaluation seeds.
 This is the one slow unit test (a few minutes on two cores): it trains a world-frame team on
 Push Block's ``book_gap1`` preset (the first stage of the book's curriculum: blocks start at
 most 1 from the goal), with the collector process on the second core. The run is seeded, so
-it gives the same team every time on the same machine and library versions.
+it gives the same team every time on the same machine and library versions, but not across
+CPUs: on an AVX2-only machine 800 k agent steps gave a team that delivered 0.90 blocks an episode
+against the constant policy's 0.87, and 1.2 M steps 1.63 (success 0.67 against 0.30), so the test
+trains for 1.2 M.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import hevbook
 from hevbook.marl.evaluate import baseline_policies, evaluate_policy_factory
 from hevbook.marl.poca import POCAConfig, POCAPolicy, build_actor, load_actor, train_poca
 
-STEPS = int(os.environ.get("HEVBOOK_LEARNING_TEST_STEPS", "800000"))
+STEPS = int(os.environ.get("HEVBOOK_LEARNING_TEST_STEPS", "1200000"))
 EPISODES = 30
 EVAL_SEED = 1_000_000
 
