@@ -272,17 +272,16 @@ def test_a_closed_loop_run_trains_again_what_the_work_directory_lost(tmp_path):
     work, results = tmp_path / "work", tmp_path / "results"
     run = experiments.find_run("loop", "ci", "loop/push_block/seed0")
     experiments.execute("loop", "ci", run.id, str(work), str(results))
-    stored = {p: p.read_bytes() for p in results.rglob("*.json") if "table" not in p.name}
     # a new machine: the results came along, the work directory (teams, models) did not
     shutil.rmtree(work)
     (results / (run.id + ".json")).unlink()
+    stored = {p: p.read_bytes() for p in results.rglob("*.json") if "table" not in p.name}
     out = experiments.execute("loop", "ci", run.id, str(work), str(results))
     assert out["team"]["retrained"] and out["model"]["retrained"]
     assert out["retrain_seconds"] > 0
     assert (work / run.team.id / "checkpoint.pt").is_file()
     for path, data in stored.items():  # the team's and the model's stored results stand
-        if path.name != "seed0.json" or "loop/" not in str(path.relative_to(results)):
-            assert path.read_bytes() == data, path
+        assert path.read_bytes() == data, path
     # the seeded team trained again plays its stored evaluation episodes again
     team = json.loads((results / (run.team.id + ".json")).read_text())
     assert out["team"]["summary"] == team["summary"]
