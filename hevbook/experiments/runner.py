@@ -437,7 +437,8 @@ def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1
     """Train what a closed-loop run needs (its team, its model; each only once, and again only
     where the work directory lost it: the result then says ``retrained`` and records the time
     in ``retrain_seconds``), then play the same evaluation episodes with ground-truth grids,
-    with HEV-CVT's predicted map and with the predicted channels left empty (:func:`hevbook.perception.closed_loop.evaluate_closed_loop`).
+    with HEV-CVT's predicted map and with the predicted channels left empty
+    (:func:`hevbook.perception.closed_loop.evaluate_closed_loop`).
 
     Args:
         run: the :class:`~hevbook.experiments.grid.LoopRun`.
