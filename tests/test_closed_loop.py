@@ -52,7 +52,8 @@ def test_the_ground_truth_map_rebuilds_the_simulators_grid(name, preset):
 
 def test_the_observer_refuses_ego_frames_and_other_classes():
     with pytest.raises(ValueError, match="must be in the world frame, got frame 'ego'"):
-        PredictedMapObserver(hevbook.make_env("push_block", frame="ego"), ["agent", "goal", "block"])
+        PredictedMapObserver(hevbook.make_env("push_block", frame="ego"),
+                             ["agent", "goal", "block"])
     with pytest.raises(ValueError, match=r"the model predicts \['agent'\]; push_block's ground "
                                          r"truth is \['agent', 'goal', 'block'\]"):
         PredictedMapObserver(hevbook.make_env("push_block"), ["agent"])

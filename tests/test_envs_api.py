@@ -45,7 +45,8 @@ def test_same_seed_same_episode(name):
             if not env.agents:
                 break
             obs, rewards, *_ = env.step(policy(env, obs))
-            trace.append((sorted(obs), [obs[a].sum() for a in sorted(obs)], sorted(rewards.items())))
+            trace.append((sorted(obs), [obs[a].sum() for a in sorted(obs)],
+                          sorted(rewards.items())))
         return trace, env.state().copy()
     (a, sa), (b, sb), (c, sc) = play(7), play(7), play(8)
     assert a == b and np.array_equal(sa, sb)

@@ -248,6 +248,38 @@ def test_scene_dependence_tells_a_model_that_reads_its_scene_from_one_that_does_
                           "classes": ["agent", "goal"]})
 
 
+def _loop_result(seed, lengths, env="dungeon_escape"):
+    return {"id": f"loop/{env}/seed{seed}", "limit": 600, "model": "m",
+            "run": {"team": {"env": env, "arena": "random", "preset": "book", "seed": seed}},
+            "variants": {v: {"summary": {"success_rate": 0.5, "length_mean": length},
+                             **({"map_iou": {"iou@0.4": 0.2}} if v == "predicted" else {})}
+                         for v, length in zip(("ground_truth", "predicted", "blind"), lengths)}}
+
+
+def test_the_loop_reading_says_what_the_map_is_worth_only_when_the_intervals_say_so():
+    # predicted slower than both, blind no slower than the ground truth (as if the team ignored
+    # the map), over five seeds
+    runs = [_loop_result(s, (300 + 5 * s, 450 + 3 * s, 300 + 5 * s + (-4, 3, 0, 2, -1)[s]))
+            for s in range(5)]
+    row = tables.loop_table(runs)["rows"]["dungeon_escape"]
+    assert row["length_cost"]["low"] > 0 and row["predicted_vs_blind"]["low"] > 0
+    assert row["blind_cost"]["low"] <= 0 <= row["blind_cost"]["high"]
+    reading = row["reading"]
+    assert reading[0].startswith("acting on the predicted map costs decisions")
+    assert reading[1].startswith("the team is no slower blind")
+    assert reading[2].startswith("the predicted map is worse than none")
+    markdown = tables.loop_markdown(tables.loop_table(runs))
+    assert "acting blind" in markdown and "a wrong map misleads" in markdown
+    # a team that uses its map, and a map worth more than none
+    runs = [_loop_result(s, (30 + s, 35 + s, 45 + s)) for s in range(5)]
+    reading = tables.loop_table(runs)["rows"]["dungeon_escape"]["reading"]
+    assert reading[1].startswith("the team uses the map")
+    assert reading[2].startswith("the predicted map is worth more than none")
+    # two seeds read nothing, however far apart
+    reading = tables.loop_table(runs[:2])["rows"]["dungeon_escape"]["reading"]
+    assert reading == ["2 team seeds, below the 3 needed for a reading"]
+
+
 def test_a_closed_loop_run_trains_its_team_and_model_once_and_plays_three_variants(tmp_path):
     work, results = str(tmp_path / "work"), str(tmp_path / "results")
     run = experiments.find_run("loop", "ci", "loop/push_block/seed0")

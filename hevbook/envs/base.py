@@ -174,7 +174,8 @@ class ArenaEnv(ParallelEnv):
     AGENT_PUSH = 400.0  # N, design: full speed within one decision when nothing is in the way
     #: height of each footprint kind for the cameras (0: painted on the floor)
     KIND_HEIGHTS: dict[str, float] = {}
-    metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / (SUBSTEPS * PHYSICS_DT))),
+    metadata = {"render_modes": ["rgb_array"],
+                "render_fps": int(round(1 / (SUBSTEPS * PHYSICS_DT))),
                 "is_parallelizable": True}
 
     def __init__(self, frame: str = "world", render_mode: str | None = None,

@@ -235,8 +235,9 @@ def perception_table(results: list[dict]) -> dict:
 
 def marl_table(results: list[dict]) -> dict:
     """Table 3 from MARL results: per env (and arena) and frame, success rate, episode length
-    (timeouts at the limit) and objects delivered an episode across seeds, the paper-style mean +- sd over the successful
-    episodes of all seeds, the probability that world-centric teams finish sooner, verdicts.
+    (timeouts at the limit) and objects delivered an episode across seeds, the paper-style
+    mean +- sd over the successful episodes of all seeds, the probability that world-centric
+    teams finish sooner, verdicts.
 
     Args:
         results: MARL results (:func:`load_results`).
@@ -297,15 +298,21 @@ def marl_table(results: list[dict]) -> dict:
 
 def loop_table(results: list[dict]) -> dict:
     """The closed loop from loop results: per env, each variant's success rate and episode
-    length across team seeds, the cost of acting on the predicted map (predicted minus
-    ground-truth length, per seed), and the IoU of the maps the teams acted on.
+    length across team seeds, the length differences the loop is about (per seed, then an
+    interval), the IoU of the maps the teams acted on, and a reading (:func:`loop_reading`).
+
+    The differences are in decisions an episode, per seed: ``length_cost`` is predicted minus
+    ground truth (the price of perception), ``blind_cost`` blind minus ground truth (what the map
+    is worth to the team), ``predicted_vs_blind`` predicted minus blind (below 0: the predicted
+    map is worth more than none).
 
     Args:
         results: loop results (:func:`load_results`).
 
     Returns:
         ``{"rows": {cell: {"env", "preset", "limit", "variants": {variant: {"success",
-        "length"}}, "length_cost", "map_iou", "model"}}, "runs": n}``.
+        "length"}}, "length_cost", "blind_cost", "predicted_vs_blind", "map_iou", "reading",
+        "model"}}, "runs": n}``.
     """
     rows: dict[str, dict] = {}
     for r in results:
@@ -323,16 +330,70 @@ def loop_table(results: list[dict]) -> dict:
                                "length": interval([r["variants"][v]["summary"]["length_mean"]
                                                    for r in runs])}
                            for v in variants}
-        if {"ground_truth", "predicted"} <= set(variants):
-            row["length_cost"] = interval([r["variants"]["predicted"]["summary"]["length_mean"]
-                                           - r["variants"]["ground_truth"]["summary"]
-                                           ["length_mean"] for r in runs])
+        for key, (a, b) in LOOP_DIFFERENCES.items():
+            if {a, b} <= set(variants):
+                row[key] = interval([r["variants"][a]["summary"]["length_mean"]
+                                     - r["variants"][b]["summary"]["length_mean"]
+                                     for r in runs])
         keys = sorted({k for r in runs for k in r["variants"].get("predicted", {})
                        .get("map_iou", {})})
         row["map_iou"] = {k: interval([r["variants"]["predicted"]["map_iou"][k] for r in runs])
                           for k in keys}
+        row["reading"] = loop_reading(row)
         row["model"] = runs[0]["model"]
     return {"rows": rows, "runs": len(results)}
+
+
+#: the length differences of :func:`loop_table`: name -> (variant, minus variant).
+LOOP_DIFFERENCES = {"length_cost": ("predicted", "ground_truth"),
+                    "blind_cost": ("blind", "ground_truth"),
+                    "predicted_vs_blind": ("predicted", "blind")}
+
+
+def _sign(iv: dict | None) -> int | None:
+    """+1 or -1 when the whole interval is above or below 0, 0 when it holds 0."""
+    if iv is None:
+        return None
+    return 1 if iv["low"] > 0 else -1 if iv["high"] < 0 else 0
+
+
+def loop_reading(row: dict) -> list[str]:
+    """What one env's closed loop says, decided by intervals only (as the tables' verdicts).
+
+    Three questions, each answered only when the interval of its per-seed difference of
+    episode lengths lies wholly on one side of 0 and the env has :data:`MIN_SEEDS` seeds:
+    does acting on the predicted map cost decisions (``length_cost``); does the team use the
+    map at all, i.e. is it slower blind (``blind_cost``); and is the predicted map worth more
+    than none (``predicted_vs_blind``).
+
+    Args:
+        row: a row of :func:`loop_table` (its differences computed).
+
+    Returns:
+        One sentence per question.
+    """
+    n = len(row["seeds"])
+    if n < MIN_SEEDS:
+        return [f"{n} team seed{'s' if n != 1 else ''}, below the {MIN_SEEDS} needed for a "
+                "reading"]
+    price = {1: "acting on the predicted map costs decisions (interval above 0)",
+             0: "no price of perception the interval can tell from 0",
+             -1: "the predicted map is faster than the ground truth (interval below 0)"}
+    worth = {1: "the team uses the map: blind, it is slower (interval above 0)",
+             0: "the team is no slower blind: its episode length does not rest on the "
+                "channels the map fills",
+             -1: "the team is faster blind than on the ground truth (interval below 0)"}
+    versus = {-1: "the predicted map is worth more than none (interval below 0)",
+              0: "the predicted map cannot be told from none",
+              1: "the predicted map is worse than none: a wrong map misleads more than an "
+                 "empty one (interval above 0)"}
+    out = []
+    for key, phrases in (("length_cost", price), ("blind_cost", worth),
+                         ("predicted_vs_blind", versus)):
+        sign = _sign(row.get(key))
+        if sign is not None:
+            out.append(phrases[sign])
+    return out
 
 
 def loop_markdown(table: dict) -> str:
@@ -351,8 +412,10 @@ def loop_markdown(table: dict) -> str:
     for name, row in table["rows"].items():
         cost = row.get("length_cost")
         iou = row["map_iou"].get("iou@0.4")
-        lines.append(f"* {name}: the predicted map costs {_fmt(cost)} decisions an episode; "
-                     f"the maps the teams acted on scored IoU {_fmt(iou, 100)} % at 0.4")
+        lines.append(f"* {name}: the predicted map costs {_fmt(cost)} decisions an episode, "
+                     f"acting blind {_fmt(row.get('blind_cost'))}; the maps the teams acted on "
+                     f"scored IoU {_fmt(iou, 100)} % at 0.4. Reading: "
+                     + "; ".join(row["reading"]) + ".")
     return "\n".join(lines) + "\n"
 
 

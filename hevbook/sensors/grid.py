@@ -78,8 +78,8 @@ class Footprints:
 
     Boxes: ``box_center (N, 2)``, ``box_half (N, 2)`` half extents along the box's own axes,
     ``box_angle (N,)``, ``box_kind (N,)`` indices into ``kinds``, ``box_agent (N,)`` the agent's
-    index for footprints of kind ``"agent"`` and -1 for every other kind. Discs: ``disc_center (M, 2)``, ``disc_radius (M,)``, ``disc_kind (M,)``,
-    ``disc_agent (M,)``.
+    index for footprints of kind ``"agent"`` and -1 for every other kind. Discs:
+    ``disc_center (M, 2)``, ``disc_radius (M,)``, ``disc_kind (M,)``, ``disc_agent (M,)``.
 
     Args:
         kinds: the kind names that ``box_kind`` and ``disc_kind`` index.
