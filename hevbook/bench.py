@@ -19,16 +19,15 @@ the commit, and each benchmark's result as ``hevbook bench NAME`` would write it
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import platform
 import time
 from dataclasses import dataclass
-from datetime import datetime, timezone
 from typing import Callable
 
 import numpy as np
+
+from .provenance import machine_info, run_machine_info
 
 #: targets of ``bench envs``: the least ratio to mpe2's rate in every frame.
 ENV_TARGETS = {"push_block": 1.5, "dungeon_escape": 1.5, "planar_construction": 0.5}
@@ -58,41 +57,6 @@ def _steps_per_second(make, steps: int, repeats: int, seed: int = 0) -> float:
         best = max(best, steps / (time.perf_counter() - start))
         env.close()
     return best
-
-
-def source_commit() -> str | None:
-    """The git commit of the hevbook checkout this runs from (``+dirty`` with local changes),
-    or ``None`` outside a git checkout."""
-    import subprocess
-
-    here = os.path.dirname(os.path.abspath(__file__))
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
-                                text=True, timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=here, capture_output=True, text=True, timeout=10).stdout
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return commit + ("+dirty" if dirty.strip() else "")
-
-
-def machine_info() -> dict:
-    """The machine a benchmark ran on: CPU model, cores, threads, versions, date."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    import pymunk
-
-    import hevbook
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "numpy": np.__version__, "pymunk": pymunk.version, "hevbook": hevbook.__version__,
-            "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}
 
 
 def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=True) -> dict:
@@ -164,20 +128,6 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
                   f"{row['ratio']:.2f}x mpe2 (target {row['target']}x: {flag})", flush=True)
     return {"benchmark": "envs", "steps": steps, "repeats": repeats, "machine": machine_info(),
             "peer": peer, "rows": rows}
-
-
-def write_json(result: dict, path: str) -> None:
-    """Write a benchmark result atomically (temp file, then rename).
-
-    Args:
-        result: what :func:`bench_envs` or :func:`bench_render` returned.
-        path: the JSON file to write.
-    """
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(result, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
 
 
 #: targets of ``bench render``: milliseconds on one core.
@@ -406,19 +356,6 @@ register(Benchmark("train", _run_train, "agent steps per second of MA-POCA besid
                    "agent steps per measurement (default: three rollouts of 32 env copies x "
                    "64 decisions; below 1,000 the rollouts shrink to 2 x 16, a smoke test)",
                    requires=("torch", "stable_baselines3")))
-
-
-def run_machine_info() -> dict:
-    """:func:`machine_info` with torch beside it: its version and ``torch.get_num_threads()``
-    (``None`` where torch is not installed)."""
-    info = machine_info()
-    try:
-        import torch
-    except ImportError:
-        info.update(torch=None, torch_threads=None)
-    else:
-        info.update(torch=torch.__version__, torch_threads=torch.get_num_threads())
-    return info
 
 
 def bench_all(steps: int | None = None, repeats: int = 3, envs=None, frames=None,

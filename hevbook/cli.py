@@ -56,6 +56,7 @@ def _cmd_baselines(args) -> int:
 def _cmd_bench(args) -> int:
     from . import bench
     from .profiles import get_profile
+    from .provenance import source_commit, write_json
 
     if args.what not in bench.BENCHMARKS and args.what != "all":
         print(f"hevbook bench: unknown benchmark {args.what!r}; allowed: "
@@ -76,9 +77,9 @@ def _cmd_bench(args) -> int:
     result = bench.bench_envs(steps=steps, repeats=args.repeats, envs=args.env,
                               frames=args.frame)
     result["command"] = "hevbook " + " ".join(args.argv)
-    result["commit"] = bench.source_commit()
+    result["commit"] = source_commit()
     if args.json:
-        bench.write_json(result, args.json)
+        write_json(result, args.json)
     rows = result["rows"]
     peer = result["peer"]
     worst = min(rows, key=lambda r: r["steps_per_s"])
@@ -142,6 +143,7 @@ def _cmd_train_perception(args) -> int:
 
 def _bench_perception(args) -> int:
     from . import bench
+    from .provenance import source_commit, write_json
     from .perception.benchmark import bench_perception
 
     if args.steps is not None and args.steps < 1:
@@ -149,9 +151,9 @@ def _bench_perception(args) -> int:
         return 2
     result = bench_perception(steps=args.steps, repeats=args.repeats)
     result["command"] = "hevbook " + " ".join(args.argv)
-    result["commit"] = bench.source_commit()
+    result["commit"] = source_commit()
     if args.json:
-        bench.write_json(result, args.json)
+        write_json(result, args.json)
     cpu = next(r for r in result["rows"] if r["scale"] == "cpu")
     flag = "meets" if cpu["meets_targets"] else "misses"
     where = f"; results in {args.json}" if args.json else ""
@@ -190,7 +192,7 @@ def _cmd_train(args) -> int:
     import signal
     from datetime import datetime, timezone
 
-    from .bench import source_commit
+    from .provenance import source_commit
 
     if args.steps < 1:
         raise ValueError(f"--steps must be positive, got {args.steps}")
@@ -256,7 +258,7 @@ def _cmd_train(args) -> int:
 def _cmd_evaluate(args) -> int:
     import json
 
-    from .bench import source_commit, write_json
+    from .provenance import source_commit, write_json
     from .marl.evaluate import evaluate_runs
 
     result = evaluate_runs(args.runs, args.episodes, seed=args.seed,
@@ -337,6 +339,7 @@ def _cmd_experiment(args) -> int:
 
 def _bench_train(args) -> int:
     from . import bench
+    from .provenance import source_commit, write_json
     from .marl.benchmark import bench_train
 
     if args.steps is not None and args.steps < 1:
@@ -345,9 +348,9 @@ def _bench_train(args) -> int:
     result = bench_train(agent_steps=args.steps, env=(args.env or ["push_block"])[0],
                          frame=(args.frame or ["world"])[0])
     result["command"] = "hevbook " + " ".join(args.argv)
-    result["commit"] = bench.source_commit()
+    result["commit"] = source_commit()
     if args.json:
-        bench.write_json(result, args.json)
+        write_json(result, args.json)
     where = f"; results in {args.json}" if args.json else ""
     print(f"bench train: MA-POCA {result['poca_agent_steps_per_s']:.0f} agent steps/s, SB3 PPO "
           f"{result['sb3_agent_steps_per_s']:.0f}, ratio {result['ratio']:.2f} (target >= "
@@ -358,6 +361,7 @@ def _bench_train(args) -> int:
 
 def _bench_render(args) -> int:
     from . import bench
+    from .provenance import source_commit, write_json
 
     frames = args.steps if args.steps is not None else 100
     if frames < 1:
@@ -365,9 +369,9 @@ def _bench_render(args) -> int:
         return 2
     result = bench.bench_render(frames=frames, repeats=args.repeats, envs=args.env)
     result["command"] = "hevbook " + " ".join(args.argv)
-    result["commit"] = bench.source_commit()
+    result["commit"] = source_commit()
     if args.json:
-        bench.write_json(result, args.json)
+        write_json(result, args.json)
     rows = result["rows"]
     worst = max(rows, key=lambda r: r["rig_6_cameras_ms"])
     slowest = max(rows, key=lambda r: r["image_paper_ms"])
@@ -385,6 +389,7 @@ def _bench_all(args) -> int:
     from datetime import datetime, timezone
 
     from . import bench
+    from .provenance import source_commit, write_json
 
     if args.steps is not None and args.steps < 1:
         print(f"hevbook bench: --steps must be positive, got {args.steps}", file=sys.stderr)
@@ -398,8 +403,8 @@ def _bench_all(args) -> int:
     result = bench.bench_all(steps=args.steps, repeats=args.repeats, envs=args.env,
                              frames=args.frame)
     result["command"] = "hevbook " + " ".join(args.argv)
-    result["commit"] = bench.source_commit()
-    bench.write_json(result, path)
+    result["commit"] = source_commit()
+    write_json(result, path)
     ran = ", ".join(f"{name} {out['seconds']:.1f} s" for name, out in result["benchmarks"].items())
     skipped = "".join(f"; {name} skipped ({why})" for name, why in result["skipped"].items())
     print(f"bench all: {ran}{skipped}; results in {path}")

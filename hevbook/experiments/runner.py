@@ -162,7 +162,7 @@ def _started_commit() -> str | None:
     """The commit of the code this process imported (read once, when a run starts: editing the
     checkout while a run trains does not change what it records)."""
     if "commit" not in _STARTED_AT_COMMIT:
-        from ..bench import source_commit
+        from ..provenance import source_commit
 
         _STARTED_AT_COMMIT["commit"] = source_commit()
     return _STARTED_AT_COMMIT["commit"]

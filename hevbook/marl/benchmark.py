@@ -84,7 +84,7 @@ def bench_train(agent_steps: int | None = None, threads: int = 2, env: str = "pu
     """
     import hevbook
 
-    from ..bench import machine_info
+    from ..provenance import machine_info
     from .poca import POCAConfig
     from .ppo_sb3 import SB3PPOConfig
 

@@ -142,7 +142,7 @@ def bench_perception(steps: int | None = None, repeats: int = 3, threads: int = 
     Raises:
         ValueError: for an unknown scale or bad sizes.
     """
-    from ..bench import run_machine_info
+    from ..provenance import run_machine_info
 
     known = [name for name, _, _ in SCALES]
     for s in scales:

@@ -32,6 +32,8 @@ import math
 
 import numpy as np
 
+from .footprint_bounds import footprint_extent
+
 #: height of the agent cameras above the floor (REFERENCE.md section 7)
 CAMERA_HEIGHT = 1.35
 #: horizontal field of view of the Raspberry Pi Camera Module 3, degrees (REFERENCE.md section 7)
@@ -253,9 +255,8 @@ def arena_extent(env) -> tuple[np.ndarray, np.ndarray]:
     Returns:
         ``(lo, hi)``, float64 ``(2,)`` each.
     """
-    from .raster import _extent
     fp = env.footprints()
-    return _extent(fp.box_center, fp.box_half, fp.box_angle, fp.disc_center, fp.disc_radius)
+    return footprint_extent(fp.box_center, fp.box_half, fp.box_angle, fp.disc_center, fp.disc_radius)
 
 
 def debug_camera(env, image_size=(640, 360), hfov_deg: float = 60.0,

@@ -44,6 +44,7 @@ import cv2
 import numpy as np
 
 from .camera import CameraRig, PinholeCamera
+from .footprint_bounds import box_corners, footprint_extent
 from .topdown import KIND_COLORS
 
 #: RGB of the sky and of the ground outside the arena (design: apart from every kind's colour).
@@ -71,19 +72,11 @@ _PX_LIMIT = 1.0e6  # projected coordinates are clamped here so that they fit int
 
 # -- scene construction --------------------------------------------------------------------
 
-def _box_corners(center, half, angle) -> np.ndarray:
-    """``(N, 4, 2)`` counter-clockwise corners of oriented boxes."""
-    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
-    lx = np.array([-1.0, 1.0, 1.0, -1.0]) * half[:, :1]
-    ly = np.array([-1.0, -1.0, 1.0, 1.0]) * half[:, 1:2]
-    return np.stack([center[:, :1] + c * lx - s * ly, center[:, 1:2] + s * lx + c * ly], axis=-1)
-
-
 def _split_boxes(center, half, angle):
     """Split boxes into pieces of side at most ``CHUNK``.
 
     Returns the pieces' ``center, half, angle``, the index of the box each came from, and a
-    ``(P, 4)`` mask of the piece's sides (in :func:`_box_corners` edge order: -y, +x, +y, -x in
+    ``(P, 4)`` mask of the piece's sides (in :func:`box_corners` edge order: -y, +x, +y, -x in
     the box's own axes) that lie on the box's outside."""
     m = np.maximum(np.ceil(2 * half / CHUNK - 1e-9), 1).astype(np.int64)  # (N, 2)
     counts = m[:, 0] * m[:, 1]
@@ -220,7 +213,7 @@ def build_scene(env) -> Scene:
     pc, ph, pa, src, outside = _split_boxes(b_center[solid], b_half[solid], b_angle[solid])
     p_color, p_height = b_color[solid][src], b_height[solid][src]
     n_box_obj = len(pc)
-    corners = _box_corners(pc, ph, pa)  # (P, 4, 2)
+    corners = box_corners(pc, ph, pa)  # (P, 4, 2)
     obj = np.arange(n_box_obj)
     _add_prisms(groups, corners, p_height, p_color, obj, outside)
 
@@ -240,7 +233,7 @@ def build_scene(env) -> Scene:
     obj_agent = np.concatenate([b_agent[solid][src], fp.disc_agent[d_solid]])
 
     # -- background: ground, floor, paint --------------------------------------------------
-    lo, hi = _extent(b_center, b_half, b_angle, fp.disc_center, fp.disc_radius)
+    lo, hi = footprint_extent(b_center, b_half, b_angle, fp.disc_center, fp.disc_radius)
     far_lo, far_hi = lo - GROUND_REACH, hi + GROUND_REACH
     groups.add(_rect(far_lo, far_hi)[None], up, np.array(GROUND_COLOR, dtype=np.float64), 0, -1)
     if by_piece:
@@ -254,7 +247,7 @@ def build_scene(env) -> Scene:
     else:
         walls = fp.box_kind == wall_kind
         if walls.any():  # the floor reaches under the walls, whose inside bounds it
-            f_lo, f_hi = _extent(fp.box_center[walls], fp.box_half[walls],
+            f_lo, f_hi = footprint_extent(fp.box_center[walls], fp.box_half[walls],
                                  fp.box_angle[walls], np.zeros((0, 2)), np.zeros(0))
         else:
             f_lo, f_hi = lo, hi
@@ -262,7 +255,7 @@ def build_scene(env) -> Scene:
                    1, -1)
     paint_b = (kind_height[fp.box_kind] == 0) if len(fp.box_kind) else np.zeros(0, dtype=bool)
     if paint_b.any():
-        c = _box_corners(fp.box_center[paint_b], fp.box_half[paint_b], fp.box_angle[paint_b])
+        c = box_corners(fp.box_center[paint_b], fp.box_half[paint_b], fp.box_angle[paint_b])
         verts = np.concatenate([c, np.zeros(c.shape[:2] + (1,))], axis=-1)
         groups.add(verts, up, kind_color[fp.box_kind[paint_b]], 2, -1)
     paint_d = (kind_height[fp.disc_kind] == 0) if len(fp.disc_kind) else np.zeros(0, dtype=bool)
@@ -301,19 +294,6 @@ def _add_prisms(groups, corners, height, color, obj, outside):
 def _rect(lo, hi) -> np.ndarray:
     return np.array([(lo[0], lo[1], 0.0), (hi[0], lo[1], 0.0), (hi[0], hi[1], 0.0),
                      (lo[0], hi[1], 0.0)])
-
-
-def _extent(b_center, b_half, b_angle, d_center, d_radius):
-    """``(lo, hi)`` corners of the box around boxes and discs (exact box corners)."""
-    pts = [np.zeros((0, 2))]
-    if len(b_center):
-        pts.append(_box_corners(b_center, b_half, b_angle).reshape(-1, 2))
-    if len(d_center):
-        pts += [d_center - d_radius[:, None], d_center + d_radius[:, None]]
-    pts = np.concatenate(pts)
-    if not len(pts):
-        return np.array([-1.0, -1.0]), np.array([1.0, 1.0])
-    return pts.min(axis=0), pts.max(axis=0)
 
 
 # -- drawing -------------------------------------------------------------------------------
