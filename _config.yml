@@ -88,11 +88,31 @@ sphinx:
     - sphinx.ext.autodoc
     - sphinx.ext.autosummary
     - sphinx.ext.napoleon
+    # MathJax 3.2.2's files, copied into _static/mathjax (see mathjax_path below)
+    - sphinx-mathjax-offline
   # hevbook_autodoc: how data and attribute docstrings reach napoleon (see its docstring).
   local_extensions:
     hevbook_autodoc: book/api/_ext
+    # hevbook_offline: no thebe scripts while thebe is off, no Font Awesome CDN link in the
+    # animations' outputs: the pages load nothing from outside the book (see its docstring)
+    hevbook_offline: book/api/_ext
+  # `config:` below is merged into jupyter-book's settings, not put over them, so that
+  # html_theme_options adds to the theme options jupyter-book derives from this file.
+  recursive_update: true
   config:
     numfig: true
+    # pydata-sphinx-theme's light/dark mode when the reader has chosen none: without it the
+    # theme logs "Got invalid theme mode" (a console error) on a reader's first visit.
+    html_theme_options:
+      default_mode: auto
+    # Markdown printed by code cells (IPython's Markdown) is parsed as MyST, like the pages:
+    # its pipe tables become tables and its $...$ becomes math. myst-nb's default,
+    # commonmark, has no tables and showed them as runs of `| ... |---|` text.
+    nb_render_markdown_format: myst
+    # MathJax 3 is served from the book itself (_static/mathjax, copied at the end of the build
+    # by the sphinx-mathjax-offline package, which sets the same path), so the mathematics is
+    # typeset with no network, as when a reader opens _build/html/index.html.
+    mathjax_path: mathjax/tex-chtml.js
     # In-text citations read "[Nash et al., 2023]"; {cite:t} reads "Nash et al. [2023]".
     bibtex_reference_style: author_year
     # Cross-references must resolve: with `-n` every unresolved reference is a warning.

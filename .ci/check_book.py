@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Open the built HTML book in headless Chromium, as a reader sees it, and check every page.
+r"""Open the built HTML book in headless Chromium, as a reader sees it, and check every page.
 
 Usage (after a build)::
 
@@ -7,9 +7,19 @@ Usage (after a build)::
 
 For every page of the table of contents (the root page also through ``index.html``) the check
 
-* loads the page and fails on every SEVERE entry of the browser's console log (the few
-  known-harmless messages are listed in ``KNOWN_HARMLESS`` with the reason; every entry that
-  is ignored is still printed);
+* loads the page, waits for MathJax to typeset it, and fails on every SEVERE entry of the
+  browser's console log: an error of any script, a resource that failed to load (a CDN
+  included: the check runs with no network, as a reader may). The one allowance is
+  ``KNOWN_HARMLESS``, for a request the browser makes of its own accord, with the reason;
+  every entry ignored is still printed;
+* fails on a Markdown table that reached the page as text instead of a table: a line of the
+  page's visible text (outside ``<pre>`` and ``<code>``) that is a row ``| ... |`` followed by
+  a separator line ``|---|---|`` (as code cells that print Markdown showed before their
+  output was parsed as MyST), or a separator run ``|---|---|`` within a line;
+* fails on TeX source in the page's visible text (outside ``<pre>`` and ``<code>``, after
+  MathJax ran): math delimiters ``\(``, ``\)``, ``\[``, ``\]``, ``$$`` or ``$...$`` around
+  a formula, or a TeX command such as ``\frac`` or ``\mathbf``, which mean the math was not
+  typeset;
 * fails on every request the page makes that the book's server answers with an error;
 * checks that every ``<img>`` in the main content is loaded and not empty (``naturalWidth > 0``);
 * checks that every matplotlib animation (``Animation.to_jshtml``) has more than one frame and
@@ -60,39 +70,11 @@ PAGE_TIMEOUT_S = 30.0
 # this way is still printed, grouped by name.
 KNOWN_HARMLESS: list[tuple[str, str, str]] = [
     (
-        "font-awesome-cdn",
-        r"^https://maxcdn\.bootstrapcdn\.com/font-awesome/4\.4\.0/css/font-awesome\.min\.css"
-        r" - Failed to load resource: net::ERR_",
-        "matplotlib's to_jshtml animation widget links the Font Awesome 4.4 stylesheet from a "
-        "CDN for its button icons; this check runs without a network. The animation itself "
-        "(frames, slider, buttons) does not depend on it.",
-    ),
-    (
-        "mathjax-cdn",
-        r"^https://cdn\.jsdelivr\.net/npm/mathjax@3/es5/tex-mml-chtml\.js"
-        r" - Failed to load resource: net::ERR_",
-        "the pages with mathematics load MathJax 3 from a CDN (Sphinx's default); this check "
-        "runs without a network, so math shows as TeX source in the screenshots.",
-    ),
-    (
-        "thebe-config-twice",
-        r"Uncaught SyntaxError: Identifier 'THEBE_JS_URL' has already been declared",
-        "every page of the build carries two identical copies of sphinx-thebe's (0.3.1) inline "
-        "configuration script (const THEBE_JS_URL = ...) in its <head>; the second cannot "
-        "redeclare the constants the first declared with the same values. Thebe is off "
-        "(launch_buttons.thebe: false) and nothing on the page uses them.",
-    ),
-    (
-        "theme-mode-first-visit",
-        r"pydata-sphinx-theme\.js.*Got invalid theme mode: \. Resetting to auto\.",
-        "on a reader's first visit (a fresh browser profile) pydata-sphinx-theme finds no stored "
-        "light/dark mode, logs this with console.error and uses its default, auto.",
-    ),
-    (
         "favicon",
         r"/favicon\.ico - Failed to load resource: the server responded with a status of 404",
         "Chromium asks for /favicon.ico on its own for index.html, the redirect page that "
-        "jupyter-book writes without an icon; no page of the book links to it.",
+        "jupyter-book writes without an icon; no page of the book links to it, so the cause is "
+        "the browser's, not the book's.",
     ),
 ]
 
@@ -128,6 +110,7 @@ class PageResult:
     animations: list[int] = field(default_factory=list)  # frames per animation
     links_checked: int = 0
     external_links: int = 0
+    tables: int = 0  # <table> elements in the main content
     screenshot: str = ""
     failures: list[str] = field(default_factory=list)
     ignored: list[tuple[str, str]] = field(default_factory=list)  # (known-harmless name, entry)
@@ -216,6 +199,17 @@ def start_browser(user_data_dir: str):
 # matplotlib animation object exists with all its frames finished.
 JS_READY = """
 if (document.readyState !== 'complete') return false;
+// MathJax 3 typesets after the page has loaded: wait for its first typesetting to finish
+// (where the MathJax script did not load, there is nothing to wait for).
+const mj = window.MathJax;
+if (mj && mj.startup && mj.startup.promise) {
+  if (!window.__checkBookMathHooked) {
+    window.__checkBookMathHooked = true;
+    const done = () => { window.__checkBookMathDone = true; };
+    mj.startup.promise.then(done, done);
+  }
+  if (!window.__checkBookMathDone) return false;
+}
 for (const img of document.images) { if (!img.complete) return false; }
 for (const img of document.querySelectorAll('img[id^="_anim_img"]')) {
   const anim = window['anim' + img.id.slice('_anim_img'.length)];
@@ -248,6 +242,12 @@ const anims = Array.from(document.querySelectorAll('img[id^="_anim_img"]')).map(
     slider_max: slider ? Number(slider.max) : -1,
   };
 });
+// The text a reader sees as prose: the main content without code, scripts and typeset math.
+const prose = main.cloneNode(true);
+for (const el of prose.querySelectorAll(
+    'pre, code, kbd, samp, script, style, template, noscript, textarea, svg, mjx-container')) {
+  el.remove();
+}
 const links = Array.from(document.querySelectorAll('a[href]')).map(a => ({
   raw: a.getAttribute('href'),
   abs: a.href,
@@ -258,6 +258,8 @@ return {
   imgs: imgs,
   anims: anims,
   links: links,
+  prose: prose.textContent,
+  tables: main.querySelectorAll('table').length,
 };
 """
 
@@ -265,6 +267,59 @@ JS_HAS_ANCHOR = """
 const name = arguments[0];
 return !!(document.getElementById(name) || document.getElementsByName(name).length);
 """
+
+
+# ---------------------------------------------------------------------------------------------
+# The page's visible text: Markdown tables and TeX that did not become a table or typeset math
+
+#: a Markdown table row: a line that starts and ends with a pipe
+_TABLE_ROW = re.compile(r"^\s*\|.*\|\s*$")
+#: a Markdown table's separator line: | --- | :---: | ---: |
+_TABLE_SEPARATOR = re.compile(r"^\s*\|?(\s*:?-{3,}:?\s*\|)+(\s*:?-{3,}:?\s*)?$")
+#: two or more separator cells within one line of text (a table flowed into a paragraph)
+_TABLE_SEPARATOR_RUN = re.compile(r"(\|\s*:?-{3,}:?\s*){2,}\|")
+#: TeX that MathJax would have replaced: delimiters, display dollars, $...$ around a formula
+#: (no space just inside either dollar, so "$5 and $6" is not one), and the commands the
+#: book's mathematics uses most
+_TEX_SOURCE = re.compile(
+    r"\\[()\[\]]|\$\$"
+    r"|(?<![\\$\w])\$(?=\S)[^$\n]{1,200}(?<=[^\s\\])\$(?![\w$])"
+    r"|\\(?:frac|dfrac|tfrac|mathbf|mathrm|mathcal|mathbb|mathit|boldsymbol|operatorname|text"
+    r"|sum|prod|int|sqrt|left|right|begin|end|cdot|cdots|ldots|times|alpha|beta|gamma|delta"
+    r"|epsilon|varepsilon|lambda|theta|sigma|mu|pi|tau|omega|hat|tilde|bar|vec|leq|geq|le|ge"
+    r"|neq|approx|infty|partial|nabla|log|exp|min|max|arg|in|mid)(?![A-Za-z])")
+
+
+def _snippet(text: str, start: int, end: int, width: int = 40) -> str:
+    a, b = max(0, start - width), min(len(text), end + width)
+    return " ".join(text[a:b].split())
+
+
+def raw_markdown_tables(prose: str) -> list[str]:
+    """The Markdown tables that reached the page as text: the header row of each (shortened).
+
+    Args:
+        prose: the page's visible text outside code (newlines as in the HTML source).
+    """
+    found: list[str] = []
+    lines = prose.splitlines()
+    for row, nxt in zip(lines, lines[1:]):
+        if _TABLE_ROW.match(row) and _TABLE_SEPARATOR.match(nxt):
+            found.append(" ".join(row.split())[:100])
+    if not found:
+        for match in _TABLE_SEPARATOR_RUN.finditer(prose):
+            found.append(_snippet(prose, match.start(), match.end()))
+    return list(dict.fromkeys(found))
+
+
+def raw_tex(prose: str) -> list[str]:
+    """TeX source in the page's visible text: each hit with some text around it.
+
+    Args:
+        prose: the page's visible text outside code, after MathJax ran.
+    """
+    return list(dict.fromkeys(f"{m.group(0)} in ...{_snippet(prose, m.start(), m.end(), 25)}..."
+                              for m in _TEX_SOURCE.finditer(prose)))
 
 
 def _console(driver) -> list[dict]:
@@ -424,6 +479,15 @@ def check_page(driver, server, origin, html_dir, url_path, name, screenshot_path
                 f"frames {anim['frames']}"
             )
 
+    for row in raw_markdown_tables(info["prose"]):
+        result.failures.append(f"a Markdown table shown as text, not as a table: {row!r}")
+    hits = raw_tex(info["prose"])
+    for hit in hits[:5]:
+        result.failures.append(f"TeX source shown as text (math not typeset): {hit}")
+    if len(hits) > 5:
+        result.failures.append(f"... and {len(hits) - 5} more pieces of TeX source shown as text")
+    result.tables = info["tables"]
+
     _check_links(driver, info["links"], origin, html_dir, page_file, result, anchors)
 
     if screenshot_path is not None:
@@ -492,13 +556,14 @@ def check_book(html_dir, toc_path, screenshot_dir=None) -> list[PageResult]:
 
 
 def format_table(results: list[PageResult]) -> str:
-    header = ("page", "load (ms)", "figures", "animations (frames)", "links checked", "screenshot")
+    header = ("page", "load (ms)", "figures", "tables", "animations (frames)", "links checked",
+              "screenshot")
     rows = [header]
     for r in results:
         frames = ", ".join(map(str, r.animations))
         anims = f"{len(r.animations)} ({frames})" if r.animations else "0"
-        rows.append((r.page, f"{r.load_ms:.0f}", str(r.figures), anims, str(r.links_checked),
-                     r.screenshot or "-"))
+        rows.append((r.page, f"{r.load_ms:.0f}", str(r.figures), str(r.tables), anims,
+                     str(r.links_checked), r.screenshot or "-"))
     widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
     lines = ["  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))

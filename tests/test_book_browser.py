@@ -16,6 +16,7 @@ from __future__ import annotations
 import base64
 import importlib.util
 import io
+import re
 import sys
 from pathlib import Path
 
@@ -65,7 +66,10 @@ def _animation_html(frames: int) -> str:
     fig, ax = plt.subplots(figsize=(1, 1), dpi=30)
     (line,) = ax.plot([0, 1], [0, 0])
     anim = FuncAnimation(fig, lambda i: line.set_ydata([0, i]) or (line,), frames=frames)
-    html = anim.to_jshtml()
+    # as the book's build does (book/api/_ext/hevbook_offline.py): no Font Awesome CDN link,
+    # which a reader without a network could not load
+    html = re.sub(r'<link\b[^>]*href="https://maxcdn\.bootstrapcdn\.com/[^"]*"[^>]*>', "",
+                  anim.to_jshtml())
     plt.close(fig)
     return html
 
@@ -93,15 +97,31 @@ def _tiny_book(root: Path, broken: bool) -> tuple[Path, Path]:
         '<a href="https://example.org/">outside</a>, <a href="mailto:a@b.c">mail</a></p>',
     ]
     chapter = ['<h2 id="results">Results</h2>', _animation_html(3),
-               '<p><a href="intro.html">back</a></p>']
+               '<p><a href="intro.html">back</a></p>',
+               # a rendered table, and table and TeX text inside code, which are allowed
+               "<table><tr><th>frame</th><th>IoU</th></tr><tr><td>world</td><td>0.9</td></tr>"
+               "</table>",
+               "<pre>| frame | IoU |\n|---|---|\n| world | 0.9 |</pre>",
+               "<p>The loss is <code>\\frac{a}{b}</code>; it costs $5 or $6.</p>"]
     if broken:
         intro += [
             '<img src="../_images/missing.png" alt="gone">',
             '<p><a href="chapter.html#no-such-section">dangling</a> '
             '<a href="nowhere.html">nowhere</a> <a href="#no-such-id">anchor</a></p>',
             "<script>console.error('something broke');</script>",
+            # the same inline script twice (as sphinx-thebe's under Sphinx 7.4)
+            "<script>const THEBE_JS_URL = 'x'</script><script>const THEBE_JS_URL = 'x'</script>",
+            # a stylesheet from a CDN, which a reader without a network cannot load
+            '<link rel="stylesheet" href="https://cdn.invalid/font-awesome.min.css">',
         ]
-        chapter.append(_animation_html(1))
+        chapter += [
+            _animation_html(1),
+            # Markdown printed by a code cell and parsed as CommonMark, which has no tables
+            "<p>| dataset | world | ego |\n|---|---|---|\n| push_block | 0.9 | 0.6 |</p>",
+            # mathematics that MathJax did not typeset
+            '<p>The rotation <span class="math notranslate nohighlight">\\(\\mathbf{R}_k\\)'
+            "</span> is known.</p>",
+        ]
     (html / "book" / "intro.html").write_text(PAGE.format(title="Intro", body="\n".join(intro)))
     (html / "book" / "chapter.html").write_text(
         PAGE.format(title="Chapter", body="\n".join(chapter))
@@ -119,6 +139,7 @@ def test_check_finds_what_a_reader_would(tmp_path):
     assert list(by_page) == ["index.html", "book/intro", "book/chapter"]
     assert [f for r in results for f in r.failures] == []
     assert by_page["book/intro"].figures == 1
+    assert by_page["book/chapter"].tables == 1
     assert by_page["book/chapter"].animations == [3]
     assert by_page["book/intro"].links_checked == 2
     assert by_page["book/intro"].external_links == 1
@@ -134,6 +155,13 @@ def test_check_finds_what_a_reader_would(tmp_path):
     assert "no id 'no-such-id' on this page" in failures
     assert "console SEVERE" in failures and "something broke" in failures
     assert "1 frame(s)" in failures
+    assert "Identifier 'THEBE_JS_URL' has already been declared" in failures
+    assert "https://cdn.invalid/font-awesome.min.css" in failures
+    assert "a Markdown table shown as text, not as a table: '| dataset | world | ego |'" \
+        in failures
+    assert "TeX source shown as text (math not typeset): \\mathbf in" in failures
+    # the table inside <pre> and the TeX inside <code> of the intact page are not reported
+    assert failures.count("Markdown table shown as text") == 1
     assert "/_images/missing.png, which the book answers with 404" in failures
 
 
