@@ -9,7 +9,8 @@ mpe2 ``simple_spread`` (3 agents, Parallel API) when mpe2 is installed.
 (:class:`hevbook.render.SceneRenderer <hevbook.render.raster.SceneRenderer>`) on the states of a
 random-action rollout of every env, pinned to one core: every camera of every live agent at the
 book's image size, and one image at the paper's 480 x 224. Its targets are absolute times on one
-core (REFERENCE.md section 7 sizes): a six-camera rig at the book size in 5 ms, one paper-size
+core (image sizes: :ref:`design notes <design-cameras>`): a six-camera rig at the book size in 5 ms,
+one paper-size
 image in 3 ms.
 
 ``all`` runs every benchmark of the registry :data:`BENCHMARKS` in one go and writes one JSON
@@ -132,7 +133,7 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
 
 #: targets of ``bench render``: milliseconds on one core.
 RENDER_TARGETS_MS = {"rig_6_cameras_book": 5.0, "image_paper": 3.0}
-#: the paper's image size (REFERENCE.md section 7)
+#: the paper's image size (:ref:`design notes <design-cameras>`)
 PAPER_IMAGE_SIZE = (480, 224)
 
 

@@ -2,7 +2,8 @@
 
 A perception sample is one scene, seen at one decision of an episode: what every agent's cameras
 see, where each camera points on its agent, and the top-down ground truth the perception model
-must produce (REFERENCE.md sections 6 and 7). ``hevbook collect`` and
+must produce (design notes: :ref:`design-grid-sensors`, :ref:`design-cameras`). ``hevbook collect``
+and
 :func:`hevbook.data.record_dataset <hevbook.data.recorder.record_dataset>` write it;
 :func:`hevbook.data.open_dataset <hevbook.data.dataset.open_dataset>` reads it.
 
@@ -59,7 +60,8 @@ The ground truth is occupancy (a cell is set when any part of a footprint covers
 stored as 0/1 bytes; the reader returns float32. ``agent_poses`` is there for analysis (where
 was the team when the model failed?) and is never a model input: the Herd's Eye View model must
 localise from pixels, so each sample gives ``K`` and ``R`` per camera but not the agent's place
-in the world (REFERENCE.md section 7). :func:`~hevbook.data.dataset.open_dataset` leaves the
+in the world (:ref:`design notes <design-cameras>`). :func:`~hevbook.data.dataset.open_dataset`
+leaves the
 poses out unless asked.
 
 ``manifest.json`` holds: ``format`` (``"hevbook-perception"``), ``schema_version``,

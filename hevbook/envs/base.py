@@ -7,7 +7,7 @@ rules read the same in every env:
 
 * ``world`` agents act with ``MultiDiscrete([3, 3])``: branch 0 is none / north / south, branch 1
   is none / east / west; the agent snaps to that compass heading and pushes forward
-  (REFERENCE.md section 2).
+  (:ref:`design notes <design-agents>`).
 * ``ego`` and ``ego_forward`` agents act with ``Discrete(7)``: no-op, forward, back, turn left,
   turn right, strafe left, strafe right; turns are 200 deg/s, strafes push at 0.75 of forward.
 * One ``step()`` is one decision: the action is held for 5 physics steps of 0.02 s.
@@ -26,9 +26,9 @@ from pettingzoo import ParallelEnv
 from ..sensors.grid import FRAMES, Channel, Footprints, GridSensor
 from ..sim.world import PHYSICS_DT, SUBSTEPS, PhysicsWorld
 
-#: turn rate of ego agents (REFERENCE.md section 2: 200 deg/s, 4 deg per physics step).
+#: turn rate of ego agents (:ref:`design notes <design-agents>`: 200 deg/s, 4 deg per physics step).
 TURN_RATE = math.radians(200.0)
-#: strafe push relative to forward (REFERENCE.md section 2).
+#: strafe push relative to forward (:ref:`design notes <design-agents>`).
 STRAFE_FACTOR = 0.75
 
 EGO_ACTIONS = ("noop", "forward", "back", "turn_left", "turn_right", "strafe_left", "strafe_right")
@@ -110,7 +110,8 @@ def _camera_yaws(x) -> str | None:
 
 
 def camera_options(yaws: tuple) -> dict[str, Option]:
-    """The options of an env's camera rig (REFERENCE.md section 7): every agent carries one
+    """The options of an env's camera rig (:ref:`design notes <design-cameras>`): every agent
+    carries one
     pinhole camera per yaw, mounted at ``camera_height`` with pitch 0 and the horizontal field
     of view ``camera_hfov``. The renderer reads them from ``env.options``.
 
@@ -165,8 +166,8 @@ class ArenaEnv(ParallelEnv):
     GT_CHANNELS: tuple[Channel, ...] = ()
     RL_GRID = (32, 32)
     GT_GRID = (64, 64)
-    # The defaults are the 1 x 1 cube agent of Push Block and Dungeon Escape (REFERENCE.md
-    # section 2); Planar Construction overrides them for its disc agents.
+    # The defaults are the 1 x 1 cube agent of Push Block and Dungeon Escape (design notes:
+    # Agents and controllers); Planar Construction overrides them for its disc agents.
     AGENT_SHAPE = "box"
     AGENT_SIZE = 1.0  # side of a box agent or radius of a disc agent
     AGENT_MASS = 10.0
@@ -259,7 +260,8 @@ class ArenaEnv(ParallelEnv):
         return GridSensor(frame, shape, cell_size, channels, self.KINDS)
 
     def ground_truth_sensor(self, frame: str) -> GridSensor:
-        """The perception ground-truth grid (REFERENCE.md section 6) in ``frame``.
+        """The perception ground-truth grid (:ref:`design notes <design-grid-sensors>`) in
+        ``frame``.
 
         Args:
             frame: ``"world"``, ``"ego"`` or ``"ego_forward"``.

@@ -9,10 +9,11 @@ Observation          ``Box(0, 1, (7, 32, 32), float32)``: self, allies, door, po
                      wall (walls and pillars 1, tombstones 0.5); cells of 0.8
 State                ``Box(0, 1, (6, 32, 32), float32)``: agent, door, portal, key, dragon, wall
                      (world frame)
-Ground truth         dragon, key, agent at 64 x 64 cells of 0.4 (REFERENCE.md section 6)
+Ground truth         dragon, key, agent at 64 x 64 cells of 0.4 (:ref:`design notes <design-grid-sensors>`)
 ===================  ==========================================================================
 
-**Task** (REFERENCE.md section 4; the ML-Agents Dungeon Escape example). The 25 x 25 arena of
+**Task** (:ref:`design notes <design-dungeon-escape>`; the ML-Agents Dungeon Escape example).
+The 25 x 25 arena of
 Push Block, with a door set into the north wall, a portal across the south-east corner and four
 pillars. A dragon (a 1.5 x 1.5 box) starts near the door and walks straight to the portal at a
 speed drawn each reset from ``dragon_speed`` (U[1, 7) u/s). It walks through pillars and
@@ -28,7 +29,8 @@ turned by a random multiple of 90 degrees each reset, so the door is on a random
 * An agent that touches the portal is removed.
 
 **Rewards.** +1 group reward when the key carrier touches the door. Nothing else is rewarded
-or penalised (no time penalty, REFERENCE.md section 4). Every agent's reward is the group reward.
+or penalised (no time penalty, :ref:`design notes <design-dungeon-escape>`). Every agent's reward is
+the group reward.
 With ``shaping`` s > 0 (design; 0, the paper's reward, by default) each decision also pays the
 change of a potential that counts the team's progress through the task's three stages: in stage
 k (0: the dragon is out, 1: the key lies on the floor, 2: it is carried) it is
@@ -48,12 +50,14 @@ at that last moment still leaves over 1,900 physics steps (38 s, five crossings 
 diagonal at the agents' 5 u/s) to fetch the key and carry it to the door. A longer limit would
 only lengthen the episodes of teams that leave the key lying and wander.
 
-**Channels.** One set for every frame (REFERENCE.md section 6): the authors' seven. Pillars
+**Channels.** One set for every frame (:ref:`design notes <design-grid-sensors>`): the authors'
+seven. Pillars
 and tombstones block like walls, so they share the wall channel; tombstones are drawn at 0.5,
 which tells where an ally fell without an eighth channel.
 
 **Spawn.** The agents start uniformly in the central 12.5 x 12.5 square at random headings, each
-with the 5 x 5 box around it clear (REFERENCE.md section 4) of the pillars, the dragon's start
+with the 5 x 5 box around it clear (:ref:`design notes <design-dungeon-escape>`) of the pillars, the
+dragon's start
 and the agents placed before it. Between the pillars that leaves a cross-shaped region, so the
 agents start near the centre lines, three or more units apart.
 
@@ -78,20 +82,21 @@ from ..sim.world import (CT_AGENT, CT_DOOR, CT_DRAGON, CT_KEY, CT_OBSTACLE, CT_P
                          PHYSICS_DT, SUBSTEPS, rotated_box, rotation, square_walls)
 from .base import ArenaEnv, Option, camera_options, float_in, int_in, is_bool
 
-ARENA_SIZE = 25.0  # side of the square arena, as Push Block (REFERENCE.md section 4)
+ARENA_SIZE = 25.0  # side of the square arena, as Push Block (design notes: Dungeon Escape)
 WALL_THICKNESS = 1.0  # design: as Push Block
-DOOR_CENTER = (0.0, 12.6)  # on the north wall (REFERENCE.md section 4)
-#: width 3 (REFERENCE.md section 4); depth design: the door's face is 0.4 inside the wall's, so
+DOOR_CENTER = (0.0, 12.6)  # on the north wall (design notes: Dungeon Escape)
+#: width 3 (:ref:`design notes <design-dungeon-escape>`); depth design: the door's face is 0.4
+#: inside the wall's, so
 #: an agent pressed against the wall beside the door touches the door's side.
 DOOR_SIZE = (3.0, 1.0)
-PORTAL_CENTER = (11.58, -11.59)  # south-east corner (REFERENCE.md section 4)
+PORTAL_CENTER = (11.58, -11.59)  # south-east corner (design notes: Dungeon Escape)
 PORTAL_ANGLE = math.pi / 4  # its long side runs from the south wall to the east wall
-PORTAL_SIZE = (4.7, 1.0)  # width 4.7 (REFERENCE.md section 4); depth design
-PILLAR_CENTERS = ((4.5, 4.0), (-4.5, 4.0), (4.5, -4.0), (-4.5, -4.0))  # REFERENCE.md section 4
-PILLAR_RADIUS = 0.72  # REFERENCE.md section 4
-DRAGON_START = (0.0, 8.0)  # REFERENCE.md section 4
-DRAGON_SIZE = 1.5  # side of the dragon's box (REFERENCE.md section 4)
-DRAGON_SPEED = (1.0, 7.0)  # u/s, U[lo, hi) each reset (REFERENCE.md section 4)
+PORTAL_SIZE = (4.7, 1.0)  # width 4.7 (design notes: Dungeon Escape); depth design
+PILLAR_CENTERS = ((4.5, 4.0), (-4.5, 4.0), (4.5, -4.0), (-4.5, -4.0))  # design notes: Dungeon Escape
+PILLAR_RADIUS = 0.72  # design notes: Dungeon Escape
+DRAGON_START = (0.0, 8.0)  # design notes: Dungeon Escape
+DRAGON_SIZE = 1.5  # side of the dragon's box (design notes: Dungeon Escape)
+DRAGON_SPEED = (1.0, 7.0)  # u/s, U[lo, hi) each reset (design notes: Dungeon Escape)
 #: design: the dragon has reached the portal when its centre is this close to the portal's
 #: centre (its front corner is then inside the portal); above the 0.7 u the fastest dragon walks
 #: in one decision, so it cannot pass the test between two decisions.
@@ -102,8 +107,8 @@ TOMBSTONE_SIZE = 1.0  # design: the removed agent's 1 x 1 footprint
 #: standing frame; the key small and low; the dragon as high as it is wide
 KIND_HEIGHTS = {"wall": 1.5, "door": 2.0, "portal": 2.0, "pillar": 2.0, "tombstone": 0.8,
                 "key": 0.4, "dragon": 1.5, "agent": 1.0}
-SPAWN_HALF = ARENA_SIZE / 4  # spawn square 12.5 x 12.5 around the centre (REFERENCE.md section 4)
-SPAWN_CLEARANCE = 2.5  # half side of the 5 x 5 box that must be clear (REFERENCE.md section 4)
+SPAWN_HALF = ARENA_SIZE / 4  # spawn square 12.5 x 12.5 around the centre (design notes: Dungeon Escape)
+SPAWN_CLEARANCE = 2.5  # half side of the 5 x 5 box that must be clear (design notes: Dungeon Escape)
 RL_CELLS = 32
 GT_CELLS = 64
 #: design: with ``shaping``, the distance (the arena's side) over which a stage's progress is
@@ -131,7 +136,7 @@ OPTIONS = {
                       "weight of the potential-based progress reward (0: the paper's)"),
     "rotate_arena": Option(True, is_bool, "turn the layout by a random multiple of 90 degrees "
                                           "at each reset"),
-    # two cameras per agent, yawed left and right (REFERENCE.md section 7)
+    # two cameras per agent, yawed left and right (design notes: Cameras)
     **camera_options((33.0, -33.0)),
 }
 

@@ -7,11 +7,12 @@ Action space         ``world``: ``MultiDiscrete([3, 3])``; ``ego``, ``ego_forwar
 Observation          ``Box(0, 1, (5, 32, 64), float32)``: target, puck (placed 0.5), self,
                      allies, wall; cells of 1.28, rows along "up" (north or the heading)
 State                ``Box(0, 1, (4, 32, 64), float32)``: target, puck, agent, wall (world frame)
-Ground truth         puck (placed or not), agent at 64 x 128 cells of 0.64 (REFERENCE.md
-                     section 6)
+Ground truth         puck (placed or not), agent at 64 x 128 cells of 0.64
+                     (:ref:`design notes <design-grid-sensors>`)
 ===================  ==========================================================================
 
-**Task** (REFERENCE.md section 5; Strickland and Vardy's planar construction, as the paper's
+**Task** (:ref:`design notes <design-planar-construction>`; Strickland and Vardy's planar
+construction, as the paper's
 authors rebuilt it in Unity). A stadium arena, 70 long (east-west) and 40 wide: a straight section
 30 long between two half-disc caps of radius 20. Each episode draws a number of pucks uniformly
 from ``[min_pucks, max_pucks]`` (2 to 16, the paper) and about 1.5 times as many target points
@@ -109,22 +110,22 @@ from ..sensors.grid import Channel, Footprints
 from ..sim.world import CT_PUCK, SUBSTEPS
 from .base import ArenaEnv, Option, camera_options, float_in, int_in, is_bool
 
-ARENA_LENGTH = 70.0  # east-west, overall (REFERENCE.md section 5)
-ARENA_WIDTH = 40.0  # north-south (REFERENCE.md section 5)
-CAP_RADIUS = ARENA_WIDTH / 2  # radius of the two half-disc caps (REFERENCE.md section 5)
+ARENA_LENGTH = 70.0  # east-west, overall (design notes: Planar Construction)
+ARENA_WIDTH = 40.0  # north-south (design notes: Planar Construction)
+CAP_RADIUS = ARENA_WIDTH / 2  # radius of the two half-disc caps (design notes: Planar Construction)
 HALF_STRAIGHT = (ARENA_LENGTH - ARENA_WIDTH) / 2  # the straight section is 30 long
 CAP_SEGMENTS = 16  # design: wall boxes per cap; the polygon bulges < 0.1 beyond the circle
 WALL_THICKNESS = 1.0  # design, as Push Block
 WALL_HEIGHT = 2.0  # design, for the cameras: a 1.35-high camera sees the wall's colour
-AGENT_RADIUS = 1.5  # REFERENCE.md section 2
-AGENT_MASS = 10.0  # REFERENCE.md section 2
+AGENT_RADIUS = 1.5  # design notes: Agents and controllers
+AGENT_MASS = 10.0  # design notes: Agents and controllers
 #: u/s; design. The original's drive is a third of the other envs' (1 u/s gained per physics
 #: step, not 3), which in our model would be about 5/3 u/s against Push Block's 5; we take 3 u/s,
 #: so that the arena, nearly three times as long, is crossed in about 230 decisions.
 AGENT_SPEED = 3.0
 AGENT_PUSH = 300.0  # N; design: 3 u/s within one decision when free, 60 x a puck's friction
-PUCK_RADIUS = 1.5  # REFERENCE.md section 5
-PUCK_MASS = 1.0  # REFERENCE.md section 5
+PUCK_RADIUS = 1.5  # design notes: Planar Construction
+PUCK_MASS = 1.0  # design notes: Planar Construction
 MAX_PUCKS = 16  # the paper: 2 to 16 pucks per round
 #: N; design. The original's pucks have no drag, but a Unity rigid body still rubs on the floor;
 #: a top-down model needs this Coulomb friction (mu = 0.5 at g = 9.81) or a pushed puck would
@@ -132,21 +133,22 @@ MAX_PUCKS = 16  # the paper: 2 to 16 pucks per round
 PUCK_FRICTION_FORCE = 0.5 * 9.81 * PUCK_MASS
 PUCK_FRICTION_TORQUE = 2 / 3 * PUCK_FRICTION_FORCE * PUCK_RADIUS  # uniform pressure on a disc
 PUCK_HEIGHT = 1.0  # design, for the cameras
-PLACEMENT_REWARD = 12.0  # group reward for placing every puck (REFERENCE.md section 5)
+PLACEMENT_REWARD = 12.0  # group reward for placing every puck (design notes: Planar Construction)
 #: design: with ``shaping`` s, a puck brought this many units nearer to placement earns s times
 #: its placement reward (see the module docstring, **Rewards**).
 SHAPING_DISTANCE = 10.0
-TARGETS_PER_PUCK = 1.5  # REFERENCE.md section 5
+TARGETS_PER_PUCK = 1.5  # design notes: Planar Construction
 TARGET_RADIUS = 0.5  # design: footprint of a target point in the grids
 SPAWN_GAP = 0.5  # design: free space between any two spawned discs and between them and walls
-#: design: pucks, and the targets "sampled like the pucks" (REFERENCE.md section 5), start this
+#: design: pucks, and the targets "sampled like the pucks"
+#: (:ref:`design notes <design-planar-construction>`), start this
 #: far inside the wall, so that an agent fits between any puck and the wall: at the start every
 #: puck can be pushed in every direction. (A puck against a wall can only slide along it.)
 OBJECT_MARGIN = PUCK_RADIUS + 2 * AGENT_RADIUS + SPAWN_GAP
 SPAWN_POOL = 1024  # candidate points drawn per layout attempt
 SPAWN_ATTEMPTS = 200  # layouts tried before giving up
 RL_ROWS, RL_COLS = 32, 64  # the paper's Table 1 (32 x 64)
-GT_ROWS, GT_COLS = 64, 128  # REFERENCE.md section 6
+GT_ROWS, GT_COLS = 64, 128  # design notes: Grid sensors
 GRID_MARGIN = 1.024  # grids cover the arena plus 2.4 % so the walls show at the edges
 
 #: the six pieces of walls and floor, in the order of ``env.piece_colors``.
@@ -155,7 +157,8 @@ PIECES = ("north_wall", "south_wall", "west_wall", "east_wall", "west_floor", "e
 PIECE_COLORS = np.array([[70, 110, 180], [200, 170, 60], [90, 160, 90], [160, 90, 160],
                          [190, 190, 190], [150, 150, 150]], dtype=np.uint8)
 
-#: The authors' curriculum (REFERENCE.md section 5): pucks 1-2 up to 8-16, threshold 32 down
+#: The authors' curriculum (:ref:`design notes <design-planar-construction>`): pucks 1-2 up to 8-16,
+#: threshold 32 down
 #: to 4, as ``(min_pucks, max_pucks, distance_threshold)`` per stage; design in between.
 CURRICULUM = ((1, 2, 32.0), (2, 4, 16.0), (4, 8, 8.0), (8, 16, 4.0))
 
@@ -303,7 +306,7 @@ OPTIONS = {
                                "draw new colours for the six wall and floor pieces every step"),
     "color_hues": Option(None, _hue_band,
                          "None, or (lo, hi): random colours only of hues in [lo, hi) degrees"),
-    # one forward camera per agent (REFERENCE.md section 7)
+    # one forward camera per agent (design notes: Cameras)
     **camera_options((0.0,)),
 }
 
@@ -376,7 +379,8 @@ class PlanarConstructionEnv(ArenaEnv):
         self.n_agents = o["n_agents"]
         self.max_steps = o["max_steps"]
         self.distance_threshold = float(o["distance_threshold"])
-        # REFERENCE.md section 5: -1 / limit per physics step, SUBSTEPS physics steps a decision
+        # -1 / limit per physics step (design notes: Planar Construction), SUBSTEPS physics steps a
+        # decision
         self.time_penalty_per_step = -1.0 / self.max_steps
         self.shaping = float(o["shaping"])
         self.rl_cell_size = ARENA_WIDTH * GRID_MARGIN / RL_ROWS
@@ -573,7 +577,8 @@ class PlanarConstructionEnv(ArenaEnv):
         return self.targets[d2.argmin(axis=1)]
 
     def agent_vectors(self) -> np.ndarray:
-        """The authors' extra 4-vector per agent (REFERENCE.md section 5), ``(n_agents, 4)``:
+        """The authors' extra 4-vector per agent (:ref:`design notes <design-planar-construction>`),
+        ``(n_agents, 4)``:
         the agent's velocity / ``AGENT_SPEED`` along its frame's right and up (world: east,
         north; ego: right, forward), the distance to the nearest target point / 32, and that
         point's bearing from "up", counter-clockwise, / 180 deg."""

@@ -7,10 +7,11 @@ Action space         ``world``: ``MultiDiscrete([3, 3])``; ``ego``, ``ego_forwar
 Observation          ``Box(0, 1, (5, 32, 32), float32)``: self, allies, block (size / 3), goal,
                      wall; cells of 0.8 (the arena plus a margin; ``grid_cells`` a side)
 State                ``Box(0, 1, (4, 32, 32), float32)``: agent, block, goal, wall (world frame)
-Ground truth         agent, goal, block at 64 x 64 cells of 0.4 (REFERENCE.md section 6)
+Ground truth         agent, goal, block at 64 x 64 cells of 0.4 (:ref:`design notes <design-grid-sensors>`)
 ===================  ==========================================================================
 
-**Task** (REFERENCE.md section 3; Cohen et al. 2022). A 25 x 25 arena with a goal strip 4.3
+**Task** (:ref:`design notes <design-push-block>`; Cohen et al. 2022). A 25 x 25 arena with a goal
+strip 4.3
 deep along one whole wall. Six blocks, two each of size 1, 2 and 3 (masses 10, 100, 150), spawn
 with the three agents in the central 12.5 x 12.5 square, each clear of the others, at random
 headings. With ``rotate_arena`` (the default) the goal wall is drawn at random each reset; without
@@ -43,17 +44,17 @@ from ..sensors.grid import Channel, Footprints
 from ..sim.world import CT_BLOCK, CT_GOAL, SUBSTEPS, rotated_box, rotation, square_walls
 from .base import ArenaEnv, Option, camera_options, float_in, int_in, is_bool
 
-ARENA_SIZE = 25.0  # side of the square arena (REFERENCE.md section 3)
+ARENA_SIZE = 25.0  # side of the square arena (design notes: Cooperative Push Block)
 GOAL_DEPTH = 4.3  # depth of the goal strip along one wall
 WALL_THICKNESS = 1.0  # design: thick enough that nothing tunnels through at these speeds
 BLOCK_SIZES = (1, 2, 3)
-BLOCK_MASS = {1: 10.0, 2: 100.0, 3: 150.0}  # REFERENCE.md section 3
+BLOCK_MASS = {1: 10.0, 2: 100.0, 3: 150.0}  # design notes: Cooperative Push Block
 AGENT_PUSH = ArenaEnv.AGENT_PUSH  # N; the cube agent's push, the unit of block friction
 #: floor friction of a size-k block in units of one agent's push: k - 1 agents cannot move it.
 BLOCK_FRICTION_IN_PUSHES = {k: k - 0.5 for k in BLOCK_SIZES}
-BLOCK_HEIGHT = 0.75  # for the cameras (REFERENCE.md section 3)
+BLOCK_HEIGHT = 0.75  # for the cameras (design notes: Cooperative Push Block)
 WALL_HEIGHT = 1.5  # design: above the 1.35 camera, so the walls meet the sky in every view
-AGENT_HEIGHT = 1.0  # a 1 x 1 x 1 cube (REFERENCE.md section 2)
+AGENT_HEIGHT = 1.0  # a 1 x 1 x 1 cube (design notes: Agents and controllers)
 SPAWN_CLEARANCE = 1.5  # half side of the clearance box (3 x 3) around a spawn point
 GOAL_CLEARANCE = 0.25  # design: the least gap between a new block's corners and the goal strip
 RL_CELLS = 32
@@ -88,7 +89,7 @@ OPTIONS = {
     "block_goal_gap": Option(None, _gap, "blocks spawn with the circle around each at most this "
                              "far from the goal (None: anywhere in the spawn square); for "
                              "curricula"),
-    # two cameras per agent, yawed left and right (REFERENCE.md section 7)
+    # two cameras per agent, yawed left and right (design notes: Cameras)
     **camera_options((33.0, -33.0)),
 }
 

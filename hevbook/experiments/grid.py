@@ -215,7 +215,7 @@ _SCALE = {
 #: MA-POCA reached a success rate of 0.01 after 440 k agent steps (world frame, seed 0); on
 #: Planar Construction ``stage0`` reached 0.05 after 400 k, and in ``small`` a random team places
 #: a puck in about one episode of fifteen. The paper trains the full tasks for ML-Agents' stock
-#: step counts (REFERENCE.md section 9).
+#: step counts (:ref:`design notes <design-ma-poca>`).
 MARL_TASKS = {
     "ci": {"push_block": ("tiny", 2_048), "dungeon_escape": ("slow_dragon", 2_048),
            "planar_construction": ("stage0", 2_048)},
@@ -225,7 +225,8 @@ MARL_TASKS = {
               "planar_construction": (None, 20_000_000)},
 }
 
-#: per profile: MA-POCA settings that differ from the stock ones (REFERENCE.md section 9). At
+#: per profile: MA-POCA settings that differ from the stock ones
+#: (:ref:`design notes <design-ma-poca>`). At
 #: the book budget a minibatch of 256 takes four gradient steps where 1,024 takes one, for about
 #: the same compute: on Push Block ``tiny`` (world frame, seed 0) it reached a success rate of
 #: 0.35 after 280 k agent steps where the stock minibatch reached 0.17.

@@ -1,4 +1,5 @@
-"""Evaluating teams on fixed seeds: trained runs beside the three baselines (REFERENCE.md 10).
+"""Evaluating teams on fixed seeds: trained runs beside the three baselines
+(:ref:`design notes <design-reporting>`).
 
 Every policy of a comparison plays the same evaluation episodes (seeds ``seed, seed + 1, ...``;
 the default :data:`EVAL_SEED` lies far from the small seeds of the chapters, and training resets

@@ -1,6 +1,7 @@
 """The networks that read grid observations, shared by MA-POCA and the PPO baseline.
 
-REFERENCE.md section 9: a grid encoder of two convolutions (16 filters 8 x 8 stride 4, then 32
+As in ML-Agents (:ref:`design notes <design-ma-poca>`): a grid encoder of two convolutions (16
+filters 8 x 8 stride 4, then 32
 filters 4 x 4 stride 2) and a dense layer, then an MLP. Both trainers build their encoders from
 :class:`GridEncoder` with the same sizes, so a comparison of the trainers compares the
 algorithms, not the networks.

@@ -28,7 +28,7 @@ its baseline; the value and the baselines regress on the same lambda-returns.
 **Losses.** PPO's clipped surrogate, clipped value and baseline losses;
 ``loss = policy + value_coef * (value + baseline_coef * baseline) - beta * entropy``; one Adam
 optimiser; the learning rate, the clip epsilon and beta decay linearly over the run
-(REFERENCE.md section 9).
+(:ref:`design notes <design-ma-poca>`).
 
 Stock ML-Agents hyperparameters are the defaults of :class:`POCAConfig` (batch 1024; buffer about
 10,240; lr 3e-4; beta 0.01; epsilon 0.2; lambda 0.95; gamma 0.99; 3 epochs; 256 x 2; horizon 64).

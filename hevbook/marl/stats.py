@@ -1,4 +1,5 @@
-"""Sound reporting of RL results (REFERENCE.md section 10; Agarwal et al. 2021, "Deep RL at the
+"""Sound reporting of RL results (:ref:`design notes <design-reporting>`; Agarwal et al. 2021, "Deep
+RL at the
 Edge of the Statistical Precipice"), in numpy and scipy.
 
 The paper reports one trained policy per cell and drops the episodes that timed out. We report,

@@ -14,7 +14,8 @@ on one thread (``one_thread`` in its row): on a machine busy with other work, tw
 wait for each other at every operation can be many times slower than one.
 
 The CPU scale is the book's (small CNN, 120 x 56); the paper scale is EfficientNet-B4 at
-480 x 224 (REFERENCE.md sections 7-8). On a machine without a GPU the paper scale gives its
+480 x 224 (design notes: :ref:`design-cameras`, :ref:`design-hev-cvt`). On a machine without a GPU
+the paper scale gives its
 parameters and one timed inference sample only: a batch-4 training step of B4 at 480 x 224 took
 about a minute and a half on one contended CPU core here, too long for ``bench all``; with CUDA
 it is measured in full on the GPU. Targets (the CPU

@@ -6,7 +6,8 @@ For a logit ``x`` with probability ``p = sigmoid(x)`` and a 0/1 target ``y``, wi
     FL(x, y) = alpha_t * (1 - p_t) ** gamma * BCE(x, y),   alpha_t = alpha y + (1 - alpha)(1 - y)
 
 ``gamma = 2`` damps the loss of the many cells that are already easy (the empty floor), so the
-few occupied cells carry the gradient. REFERENCE.md section 8 trains with ``alpha`` off (no
+few occupied cells carry the gradient. CVT (:ref:`design notes <design-hev-cvt>`) trains with
+``alpha`` off (no
 ``alpha_t`` factor); at this project's small training budgets a probe on Push Block found that
 agent and block probabilities never rose to the 0.4 threshold with alpha off, while
 ``alpha = 0.75`` (weighting the occupied cells three to one) learned them, so 0.75 is the

@@ -1,7 +1,8 @@
 """Intersection over union of predicted maps, as the Cross-View Transformer counts it.
 
 A cell is predicted occupied when its sigmoid probability is at least the threshold (0.4 in
-CVT and the paper; REFERENCE.md section 8). True positives, false positives and false negatives
+CVT and the paper; :ref:`design notes <design-hev-cvt>`). True positives, false positives and false
+negatives
 are summed over the whole validation split, and for the pooled figure over the classes too, and
 only then divided: ``IoU = TP / (TP + FP + FN)``. So a class with few occupied cells (agents)
 weighs less in the pooled number than one with many (the goal strip), and the per-class IoU,

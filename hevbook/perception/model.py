@@ -1,7 +1,8 @@
 """HEV-CVT: a Cross-View Transformer that predicts the world-centric map from all agents' cameras.
 
 The model follows the Cross-View Transformer (Zhou and Krähenbühl 2022) as the Herd's Eye View
-paper adapts it (REFERENCE.md section 8), with the one change the task forces: the agents'
+paper adapts it (:ref:`design notes <design-hev-cvt>`), with the one change the task forces: the
+agents'
 positions are unknown, so nothing in the model says where a camera stands.
 
 Inputs, per sample: every camera's image, its intrinsics ``K`` and its rotation ``R`` (camera
@@ -12,7 +13,7 @@ to agent body), and which cameras hold a live agent's view. Never a pose.
 2. **Keys and values.** At each scale the features are projected to the model width ``dim``:
    once for the values, once for the keys. Three embeddings are added to the keys:
 
-   * the *camera embedding*, an MLP of the flattened ``R`` (REFERENCE.md section 8);
+   * the *camera embedding*, an MLP of the flattened ``R`` (:ref:`design notes <design-hev-cvt>`);
    * the *ray embedding* (**design**): for every feature-map pixel, the direction of its viewing
      ray in the agent's body frame, ``R K^-1 (u, v, 1)``, normalised and mapped linearly to
      ``dim``. This is how the intrinsics enter: CVT's image embedding without the camera
@@ -73,7 +74,8 @@ class HEVCVTConfig:
         dim: model width: keys, values and queries (CVT's 128).
         heads: attention heads.
         head_dim: dimensions per head (``heads * head_dim`` is the attention width).
-        camera_hidden: hidden width of the MLP of ``R`` (REFERENCE.md section 8's D = 64).
+        camera_hidden: hidden width of the MLP of ``R`` (the paper's D = 64;
+        :ref:`design notes <design-hev-cvt>`).
         ray_embedding: add the embedding of each feature pixel's ray direction to the keys.
         rig_embedding: add a learned embedding of the camera slot to the keys.
         decoder_channels: channels of the three upsampling blocks.

@@ -6,7 +6,7 @@ One loop, readable top to bottom, every hyperparameter in :class:`PerceptionTrai
   validation scenes come from episodes never trained on;
 * the sigmoid focal loss (:func:`~hevbook.perception.losses.sigmoid_focal_loss`, gamma 2,
   alpha 0.75 by default), AdamW, a one-cycle schedule over the run's ``steps`` (warm-up 30 %,
-  div 10, final div 10) and gradient clipping at norm 5 (REFERENCE.md section 8);
+  div 10, final div 10) and gradient clipping at norm 5 (:ref:`design notes <design-hev-cvt>`);
 * validation after every epoch and at the end: IoU at 0.4 pooled and per class, and at 0.5
   (:mod:`hevbook.perception.metrics`);
 * the run directory (``out``) holds ``config.json`` (this config and the model's, written at the

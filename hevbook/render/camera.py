@@ -1,4 +1,4 @@
-"""Pinhole cameras and the camera rig each agent carries (REFERENCE.md section 7).
+"""Pinhole cameras and the camera rig each agent carries (:ref:`design notes <design-cameras>`).
 
 Frames and conventions (every rotation here is a proper rotation, det +1):
 
@@ -17,12 +17,14 @@ camera      OpenCV's: origin at the optical centre, x right in the image, y down
   down (the paper's cameras have pitch 0). Every camera of a rig sits at ``(0, 0, height)`` in
   the body frame, above the agent's centre.
 * ``CameraRig.rotations()`` gives ``R`` camera-to-body, as stored beside each image
-  (REFERENCE.md section 7): a camera-frame vector ``v_cam`` is ``R @ v_cam`` in the body frame.
+  (:ref:`design notes <design-cameras>`): a camera-frame vector ``v_cam`` is ``R @ v_cam`` in the
+  body frame.
 * ``CameraRig.world_to_camera(pose)`` gives ``R_wc, t_wc`` with ``x_cam = R_wc @ X_world + t_wc``,
   the extrinsics ``cv2.projectPoints`` takes (``rvec = cv2.Rodrigues(R_wc)[0]``, ``tvec = t_wc``).
 * Pixels are square; ``K = [[f, 0, cx], [0, f, cy], [0, 0, 1]]`` with
   ``f = (width / 2) / tan(hfov / 2)`` and the principal point at the image centre: at 480 x 224
-  and 66 degrees, ``f = 369.6``, ``cx = 240``, ``cy = 112`` (REFERENCE.md section 7). A pixel
+  and 66 degrees, ``f = 369.6``, ``cx = 240``, ``cy = 112`` (:ref:`design notes <design-cameras>`).
+  A pixel
   ``(u, v)`` has its centre at integer coordinates.
 """
 
@@ -34,9 +36,10 @@ import numpy as np
 
 from .footprint_bounds import footprint_extent
 
-#: height of the agent cameras above the floor (REFERENCE.md section 7)
+#: height of the agent cameras above the floor (:ref:`design notes <design-cameras>`)
 CAMERA_HEIGHT = 1.35
-#: horizontal field of view of the Raspberry Pi Camera Module 3, degrees (REFERENCE.md section 7)
+#: horizontal field of view of the Raspberry Pi Camera Module 3, degrees
+#: (:ref:`design notes <design-cameras>`)
 CAMERA_HFOV = 66.0
 
 

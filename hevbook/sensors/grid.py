@@ -13,8 +13,9 @@ frame            pose of the grid                                        paper's
 ===============  ======================================================  =======================
 
 Objects are *footprints*: oriented boxes and discs on the floor, each of a *kind* (``"block2"``,
-``"wall"``, ``"agent"``, ...). A cell is set when any part of a footprint covers it (REFERENCE.md
-section 6), which is decided exactly with the separating-axis test of the square cell against the
+``"wall"``, ``"agent"``, ...). A cell is set when any part of a footprint covers it
+(:ref:`design notes <design-grid-sensors>`), which is decided exactly with the separating-axis
+test of the square cell against the
 box (or the clamped distance to the disc). The test is convex, so within one grid row the covered
 cells form one interval whose ends have a closed form: the rasteriser computes, for every
 (pose, footprint, row), that interval with numpy and writes the covered cells in one fancy

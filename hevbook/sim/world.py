@@ -23,9 +23,10 @@ import numpy as np
 import pymunk
 import pymunk.batch
 
-#: physics time step in seconds (REFERENCE.md section 1).
+#: physics time step in seconds (:ref:`design notes <design-timing>`).
 PHYSICS_DT = 0.02
-#: physics steps per decision: one env ``step()`` advances this many (REFERENCE.md section 1).
+#: physics steps per decision: one env ``step()`` advances this many
+#: (:ref:`design notes <design-timing>`).
 SUBSTEPS = 5
 #: solver iterations; the pushes of several agents on one block need more than the default 10.
 SOLVER_ITERATIONS = 10
