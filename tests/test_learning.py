@@ -26,6 +26,7 @@ EPISODES = 30
 EVAL_SEED = 1_000_000
 
 
+@pytest.mark.learning
 @pytest.mark.skipif(os.environ.get("HEVBOOK_SKIP_LEARNING") == "1",
                     reason="HEVBOOK_SKIP_LEARNING=1")
 def test_a_short_run_beats_the_untrained_team_and_the_constant_policy(tmp_path):
