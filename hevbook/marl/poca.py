@@ -258,7 +258,10 @@ class MultiCategorical:
     """
 
     def __init__(self, logits: list[torch.Tensor]):
-        self.dists = [torch.distributions.Categorical(logits=lg) for lg in logits]
+        # no argument checks: they cost more than the arithmetic at these sizes, and the actions
+        # come from the same distributions
+        self.dists = [torch.distributions.Categorical(logits=lg, validate_args=False)
+                      for lg in logits]
 
     def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
         """Sample actions.
@@ -303,12 +306,19 @@ class ResidualSelfAttention(nn.Module):
     def __init__(self, dim: int, heads: int):
         super().__init__()
         self.pre_norm = nn.LayerNorm(dim)
+        # the projections of torch's multi-head attention (and so its checkpoint keys); the
+        # attention itself is written out in forward
         self.attention = nn.MultiheadAttention(dim, heads, batch_first=True)
         self.out = nn.Linear(dim, dim)
         self.post_norm = nn.LayerNorm(dim)
 
     def forward(self, entities: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
         """Pool a batch of entity sets.
+
+        The arithmetic of ``nn.MultiheadAttention`` with a key padding mask, written with
+        broadcast products: the sets hold 2 to 6 agents, and for sets that small the products
+        run faster on CPU than torch's fused attention kernel (forward and backward, one
+        thread, a 1,024-set batch of 2 entities: 42 ms against 59 ms).
 
         Args:
             entities: ``(batch, n, dim)``.
@@ -319,8 +329,14 @@ class ResidualSelfAttention(nn.Module):
             ``(batch, dim)``.
         """
         h = self.pre_norm(entities)
-        attended, _ = self.attention(h, h, h, key_padding_mask=~present, need_weights=False)
-        out = self.post_norm(entities + self.out(attended))
+        b, n, dim = h.shape
+        heads = self.attention.num_heads
+        qkv = F.linear(h, self.attention.in_proj_weight, self.attention.in_proj_bias)
+        q, k, v = qkv.view(b, n, 3, heads, dim // heads).unbind(2)  # each (b, n, heads, d)
+        scores = (q[:, :, None] * k[:, None]).sum(-1) / math.sqrt(dim // heads)  # (b, q, k, h)
+        scores = scores.masked_fill(~present[:, None, :, None], float("-inf"))
+        attended = (scores.softmax(2)[..., None] * v[:, None]).sum(2).reshape(b, n, dim)
+        out = self.post_norm(entities + self.out(self.attention.out_proj(attended)))
         weight = present.unsqueeze(-1).to(out.dtype)
         return (out * weight).sum(1) / weight.sum(1).clamp(min=1.0)
 
@@ -517,7 +533,7 @@ class POCAPolicy:
     def __call__(self, env, observations) -> dict:
         """Actions of the live agents of ``env``."""
         obs, _ = stack_observations(env, observations)
-        with torch.no_grad():
+        with torch.inference_mode():
             dist = self.actor.distribution(torch.from_numpy(obs))
             acts = dist.mode() if self.deterministic else dist.sample(self.generator)
         return to_env_actions(env, acts.numpy())
@@ -760,16 +776,12 @@ def play(actor: Actor, teams: VectorTeams, horizon: int, generator: torch.Genera
     rewards = np.zeros((horizon, n, a), np.float32)
     ended = np.zeros((horizon, n), bool)
     truncated: list[tuple[int, int, np.ndarray, np.ndarray]] = []
-    with torch.no_grad():
+    with torch.inference_mode():
         for t in range(horizon):
             obs[t], alive[t] = teams.obs, teams.alive
-            o = torch.from_numpy(obs[t])
-            m = torch.from_numpy(alive[t])
-            dist = actor.distribution(o[m])
+            dist = actor.distribution(torch.from_numpy(obs[t][alive[t]]))
             act = dist.sample(generator)
-            full = torch.zeros((n, a, branches), dtype=torch.int64)
-            full[m] = act
-            actions[t] = full.numpy()
+            actions[t][alive[t]] = act.numpy()  # absent agents keep zeros
             logp[t][alive[t]] = dist.log_prob(act).numpy()
             r, term, trunc, final_obs, final_alive = teams.step(actions[t])
             rewards[t] = r
@@ -805,7 +817,7 @@ def score(critic: POCACritic, exp: Experience, gamma: float, lam: float) -> Roll
     baselines = np.zeros((horizon, n, a), np.float32)
     next_values = np.zeros((horizon, n), np.float32)
     step = max(1, CRITIC_CHUNK // n)
-    with torch.no_grad():
+    with torch.inference_mode():
         for t0 in range(0, horizon, step):
             sl = slice(t0, t0 + step)
             o = torch.from_numpy(exp.obs[sl].reshape(-1, a, *obs_shape))
@@ -981,26 +993,29 @@ def poca_update(actor: Actor, critic: POCACritic, optimizer: torch.optim.Optimiz
         ``clip_fraction`` over the minibatches.
     """
     T, n, a = rollout.alive.shape
-    keep = rollout.alive.reshape(T * n, a).any(1)
-    flat = lambda x: torch.from_numpy(x.reshape(T * n, *x.shape[2:])[keep])  # noqa: E731
-    # observations channels-last once per update: every minibatch's (b, a, C, H, W) is then a
-    # permuted view that the convolutions read without a copy
-    obs = flat(np.ascontiguousarray(rollout.obs.transpose(0, 1, 2, 4, 5, 3)))
+    # the minibatches are drawn from the env steps where some agent acted
+    rows = torch.from_numpy(np.flatnonzero(rollout.alive.reshape(T * n, a).any(1)))
+    flat = lambda x: torch.from_numpy(x.reshape(T * n, *x.shape[2:]))  # noqa: E731
+    # observations channels-last once per update, in one copy: every minibatch's gather is then
+    # whole rows of one contiguous array, and its (b, a, C, H, W) a permuted view that the
+    # convolutions read without a copy
+    obs = flat(rollout.obs).permute(0, 1, 3, 4, 2).contiguous()
     alive, actions = flat(rollout.alive), flat(rollout.actions)
     old_logp, old_values = flat(rollout.logp), flat(rollout.values)
     old_baselines, returns = flat(rollout.baselines), flat(rollout.returns)
     advantages = returns - old_baselines
-    steps = obs.shape[0]
+    steps = len(rows)
     per_batch = max(1, config.minibatch // a)
     stats: dict[str, list] = {k: [] for k in ("policy_loss", "value_loss", "baseline_loss",
                                               "entropy", "approx_kl", "clip_fraction")}
     params = list(actor.parameters()) + list(critic.parameters())
     for _ in range(config.epochs):
-        order = torch.randperm(steps, generator=generator)
+        order = rows[torch.randperm(steps, generator=generator)]
         for start in range(0, steps, per_batch):
             idx = order[start:start + per_batch]
             m = alive[idx]
-            o = obs[idx].permute(0, 1, 4, 2, 3)  # (b, a, C, H, W), channels-last strides
+            # index_select copies whole rows: three times faster than indexing obs[idx]
+            o = obs.index_select(0, idx).permute(0, 1, 4, 2, 3)  # (b, a, C, H, W)
             # the actor reads every slot (absent ones are zeros) and the absent are dropped after:
             # cheaper than copying out the live observations
             logits = actor(o.reshape(-1, *o.shape[2:]))
@@ -1026,7 +1041,7 @@ def poca_update(actor: Actor, critic: POCACritic, optimizer: torch.optim.Optimiz
                                                         baseline_loss) - beta * entropy)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+            nn.utils.clip_grad_norm_(params, config.max_grad_norm, foreach=True)
             optimizer.step()
             with torch.no_grad():
                 log_ratio = logp - old_logp[idx][m]
@@ -1223,8 +1238,9 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
             raise ValueError(f"curriculum stage {preset!r} has other spaces or agents than "
                              f"stage {stages[0]!r}; allowed: stages with the same spaces")
     actor, critic = build_actor(config, env0), build_critic(config, env0)
+    # fused: one kernel for every parameter's step, a third of the time of the default loop
     optimizer = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()),
-                                 lr=config.lr)
+                                 lr=config.lr, fused=True)
     generator = torch.Generator().manual_seed(config.seed)
     counters = {"update": 0, "agent_steps": 0, "env_steps": 0, "episodes": 0, "stage": 0,
                 "wall_s": 0.0}
