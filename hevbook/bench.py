@@ -71,8 +71,10 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
         progress: print a line per measurement.
 
     Returns:
-        ``{"machine": ..., "peer": {"name", "steps_per_s"} or None, "rows": [{"env", "frame",
-        "agents", "steps_per_s", "ratio", "target"}]}``.
+        ``{"machine": ..., "grid_kernels": {"seconds", "from_cache"} (the compiled grid
+        kernels' start, see :func:`hevbook.sensors.raster_kernels.warm_up`), "peer": {"name",
+        "steps_per_s"} or None, "rows": [{"env", "frame", "agents", "steps_per_s", "ratio",
+        "target"}]}``.
 
     Raises:
         ValueError: for an unknown env or frame.
@@ -96,6 +98,14 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
         return _steps_per_second(lambda: simple_spread_v3.parallel_env(N=3, max_cycles=25),
                                  steps, repeats)
 
+    from .sensors.raster_kernels import warm_up
+
+    # The compiled grid kernels are loaded from numba's cache (compiled in a first process)
+    # before anything is timed; that start is reported on its own.
+    kernels = warm_up()
+    if progress:
+        how = "loaded from numba's cache" if kernels["from_cache"] else "compiled"
+        print(f"grid kernels {how} in {kernels['seconds']:.2f} s", flush=True)
     peer = None
     if simple_spread_v3 is not None:
         # measured before and after the envs; the faster figure is kept (the conservative
@@ -128,7 +138,7 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
             print(f"{row['env']:<22} {row['frame']:<12} {row['steps_per_s']:>10.0f} steps/s  "
                   f"{row['ratio']:.2f}x mpe2 (target {row['target']}x: {flag})", flush=True)
     return {"benchmark": "envs", "steps": steps, "repeats": repeats, "machine": machine_info(),
-            "peer": peer, "rows": rows}
+            "grid_kernels": kernels, "peer": peer, "rows": rows}
 
 
 #: targets of ``bench render``: milliseconds on one core.

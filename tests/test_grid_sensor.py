@@ -29,16 +29,18 @@ def _polygons_overlap(p, q):
 
 
 @pytest.mark.parametrize("frame", hevbook.FRAMES)
-@pytest.mark.parametrize("windows", [False, True])
-def test_cells_are_set_exactly_where_a_footprint_covers_part_of_them(frame, windows, monkeypatch):
-    """Brute-force separating-axis test per cell against the sensor, over the whole grid or
-    with the windows of rows that the rasteriser uses for small footprints in large scenes."""
+@pytest.mark.parametrize("backend, windows", [("numpy", False), ("numpy", True), ("numba", None)])
+def test_cells_are_set_exactly_where_a_footprint_covers_part_of_them(frame, backend, windows,
+                                                                    monkeypatch):
+    """Brute-force separating-axis test per cell against the sensor: the compiled kernels, and
+    the numpy reference over the whole grid or with the windows of rows that it uses for small
+    footprints in large scenes."""
     from hevbook.sensors import grid as grid_module
     monkeypatch.setattr(grid_module, "_WINDOW_MIN_WORK", 0 if windows else 10**9)
     rng = np.random.default_rng(1)
     kinds = ("b", "d")
     sensor = GridSensor(frame, (12, 10), 0.7, [Channel("b", {"b": 1.0}), Channel("d", {"d": 1.0})],
-                        kinds)
+                        kinds, backend=backend)
     for _ in range(8):
         boxes = [("b", tuple(rng.uniform(-4, 4, 2)), tuple(rng.uniform(0.3, 3, 2)),
                   rng.uniform(-3, 3)) for _ in range(3)]

@@ -23,7 +23,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from ..sensors.grid import FRAMES, Channel, Footprints, GridSensor
+from ..sensors.grid import BACKENDS, FRAMES, Channel, Footprints, GridSensor
 from ..sim.world import PHYSICS_DT, SUBSTEPS, PhysicsWorld
 
 #: turn rate of ego agents (:ref:`design notes <design-agents>`: 200 deg/s, 4 deg per physics step).
@@ -148,10 +148,14 @@ class ArenaEnv(ParallelEnv):
             and of the controller.
         render_mode: ``None`` or ``"rgb_array"`` (a top-down image).
         preset: a named preset of options (see ``PRESETS``), applied before ``options``.
+        grid_backend: ``"numba"`` (compiled, the default) or ``"numpy"`` (the reference) for
+            the grid sensors (see :class:`~hevbook.sensors.grid.GridSensor`); both give
+            identical grids.
         **options: the env's options (see ``OPTIONS``).
 
     Raises:
-        ValueError: unknown frame, render mode, preset or option, or an option out of range.
+        ValueError: unknown frame, render mode, preset, grid backend or option, or an option
+            out of range.
     """
 
     NAME = "arena"
@@ -180,9 +184,12 @@ class ArenaEnv(ParallelEnv):
                 "is_parallelizable": True}
 
     def __init__(self, frame: str = "world", render_mode: str | None = None,
-                 preset: str | None = None, **options):
+                 preset: str | None = None, grid_backend: str = "numba", **options):
         if frame not in FRAMES:
             raise ValueError(f"unknown frame {frame!r}; allowed: {list(FRAMES)}")
+        if grid_backend not in BACKENDS:
+            raise ValueError(f"unknown grid_backend {grid_backend!r}; allowed: {list(BACKENDS)}")
+        self.grid_backend = grid_backend
         allowed_modes = self.metadata["render_modes"]
         if render_mode is not None and render_mode not in allowed_modes:
             raise ValueError(f"unknown render_mode {render_mode!r}; allowed: None or "
@@ -211,6 +218,8 @@ class ArenaEnv(ParallelEnv):
         self._rng = np.random.default_rng()
         self._world: PhysicsWorld | None = None
         self._poses_world = None
+        self._poses_key = None
+        self._layout_key = None
         self._ended = True
 
     # -- options ----------------------------------------------------------------------------
@@ -257,7 +266,8 @@ class ArenaEnv(ParallelEnv):
         raise NotImplementedError
 
     def _make_sensor(self, frame, shape, cell_size, channels) -> GridSensor:
-        return GridSensor(frame, shape, cell_size, channels, self.KINDS)
+        return GridSensor(frame, shape, cell_size, channels, self.KINDS,
+                          backend=self.grid_backend)
 
     def ground_truth_sensor(self, frame: str) -> GridSensor:
         """The perception ground-truth grid (:ref:`design notes <design-grid-sensors>`) in
@@ -406,8 +416,10 @@ class ArenaEnv(ParallelEnv):
     def _valid_action(self, action) -> bool:
         if self.frame == "world":
             if type(action) is np.ndarray:
-                return (action.shape == (2,) and action.dtype.kind in "iu"
-                        and 0 <= action[0] <= 2 and 0 <= action[1] <= 2)
+                if action.shape != (2,) or action.dtype.kind not in "iu":
+                    return False
+                ns, ew = action.tolist()
+                return 0 <= ns <= 2 and 0 <= ew <= 2
             if isinstance(action, (list, tuple)) and len(action) == 2:
                 return all(type(x) is int and 0 <= x <= 2 for x in action)
             return False
@@ -422,7 +434,8 @@ class ArenaEnv(ParallelEnv):
         body, control = self._bodies[i], self._controls[i]
         speed = self.AGENT_SPEED
         if self.frame == "world":
-            heading = _COMPASS[int(action[0])][int(action[1])]
+            ns, ew = action.tolist() if type(action) is np.ndarray else action
+            heading = _COMPASS[int(ns)][int(ew)]
             if heading is None:
                 control.velocity = (0.0, 0.0)
                 return
@@ -465,17 +478,46 @@ class ArenaEnv(ParallelEnv):
 
     def agent_poses(self) -> np.ndarray:
         """``(n_agents, 3)`` pose ``(x, y, heading)`` of every agent (last pose if removed)."""
-        if self.num_steps == getattr(self, "_poses_step", None) and \
-                self._poses_world is self._world:
-            return self._last_poses
-        poses = self._last_poses.copy() if self._poses_world is self._world else \
-            np.zeros((self.n_agents, 3))
-        live = np.flatnonzero(self._alive)
-        if live.size:
-            ids = np.array([self._bodies[i].id for i in live], dtype=np.int64)
-            poses[live] = self._world.body_poses(ids)
-        self._last_poses, self._poses_step, self._poses_world = poses, self.num_steps, self._world
-        return poses
+        self._read_poses()
+        return self._last_poses
+
+    def _moving_bodies(self) -> list:
+        """The bodies besides the agents whose poses the footprints and rules read every step
+        (blocks, pucks, the dragon), in a fixed order while the layout does not change."""
+        return []
+
+    def _read_poses(self) -> None:
+        """Read every moving body's pose in one batch, once per physics step and layout.
+
+        The live agents' poses go to ``_last_poses`` (a new array each time, so earlier ones
+        stay as they were; removed agents keep their last pose), the poses of
+        :meth:`_moving_bodies` to ``_moving_poses``. The read is redone only after a physics
+        step, a new episode (a new world), or a body added or removed.
+        """
+        world = self._world
+        key = (world.steps, world.layout_version)
+        if self._poses_world is world and self._poses_key == key:
+            return
+        if self._poses_world is not world:
+            self._last_poses = np.zeros((self.n_agents, 3))
+        layout = (world, world.layout_version, self._alive.tobytes())
+        if self._layout_key is None or self._layout_key[0] is not world or \
+                self._layout_key[1:] != layout[1:]:
+            live = np.array([i for i in np.flatnonzero(self._alive)
+                             if self._bodies[i].space is not None], dtype=np.int64)
+            moving = self._moving_bodies()
+            self._pose_ids = np.array([self._bodies[i].id for i in live]
+                                      + [b.id for b in moving], dtype=np.int64)
+            self._pose_agents = live
+            self._layout_key = layout
+        poses = self._last_poses.copy()
+        n_live = len(self._pose_agents)
+        read = self._world.body_poses(self._pose_ids) if len(self._pose_ids) else \
+            np.zeros((0, 3))
+        poses[self._pose_agents] = read[:n_live]
+        self._moving_poses = read[n_live:]
+        self._pose_read = read
+        self._last_poses, self._poses_world, self._poses_key = poses, world, key
 
     def footprints(self) -> Footprints:
         """Everything on the floor now: the static layout and the moving objects."""
@@ -494,14 +536,28 @@ class ArenaEnv(ParallelEnv):
                     disc_radius=np.full(live.size, self.AGENT_SIZE), disc_kind=kind,
                     disc_agent=live)
 
+    def _packed_footprints(self, agent_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The moving footprints packed for the compiled sensors (see
+        :meth:`~hevbook.sensors.grid.Footprints.packed`); the envs override this to write them
+        straight into preallocated arrays, with the same footprints as
+        :meth:`_dynamic_footprints`."""
+        return self._dynamic_footprints(agent_poses).packed()
+
+    def _sense(self, sensor: GridSensor, observers) -> np.ndarray:
+        """``sensor``'s grids of the current scene for the agent indices ``observers``."""
+        poses = self.agent_poses()
+        if sensor.backend == "numpy":
+            return sensor.observe(self._dynamic_footprints(poses), poses, observers=observers,
+                                  static=self._static)
+        boxes, discs = self._packed_footprints(poses)
+        return sensor.observe_packed(boxes, discs, poses, observers=observers,
+                                     static=self._static)
+
     def _observe(self, agents=None) -> dict:
         agents = self.agents if agents is None else agents
         if not agents:
             return {}
-        idx = [self.agent_name_mapping[a] for a in agents]
-        poses = self.agent_poses()
-        grids = self.sensor.observe(self._dynamic_footprints(poses), poses, observers=idx,
-                                    static=self._static)
+        grids = self._sense(self.sensor, [self.agent_name_mapping[a] for a in agents])
         return {a: grids[k] for k, a in enumerate(agents)}
 
     def observations(self) -> dict:
@@ -546,10 +602,7 @@ class ArenaEnv(ParallelEnv):
         if frame not in self._frame_sensors:
             self._frame_sensors[frame] = self._make_sensor(frame, self.RL_GRID,
                                                            self.rl_cell_size, self.RL_CHANNELS)
-        poses = self.agent_poses()
-        return self._frame_sensors[frame].observe(
-            self._dynamic_footprints(poses), poses, observers=[self.agent_name_mapping[agent]],
-            static=self._static)[0]
+        return self._sense(self._frame_sensors[frame], [self.agent_name_mapping[agent]])[0]
 
     def state(self) -> np.ndarray:
         """The global state for a centralised critic: the world-frame grid of the RL channels
@@ -560,9 +613,7 @@ class ArenaEnv(ParallelEnv):
         """
         if self._world is None:
             raise EpisodeOver(f"state() called before reset() on {self.NAME}")
-        poses = self.agent_poses()
-        return self.state_sensor.observe(self._dynamic_footprints(poses), poses,
-                                         observers=[0], static=self._static)[0]
+        return self._sense(self.state_sensor, [0])[0]
 
     def ground_truth(self, frame: str = "world", reference_agent: int = 0) -> np.ndarray:
         """The perception target (classes x 64 x 64, or 64 x 128) in ``frame``; ego frames are
@@ -584,10 +635,7 @@ class ArenaEnv(ParallelEnv):
         key = ("ground_truth", frame)
         if key not in self._frame_sensors:
             self._frame_sensors[key] = self.ground_truth_sensor(frame)
-        poses = self.agent_poses()
-        return self._frame_sensors[key].observe(self._dynamic_footprints(poses), poses,
-                                                observers=[reference_agent],
-                                                static=self._static)[0]
+        return self._sense(self._frame_sensors[key], [reference_agent])[0]
 
     def inside_arena(self, points) -> np.ndarray:
         """Whether world points ``(..., 2)`` lie inside the arena's inner walls (square arenas

@@ -115,6 +115,7 @@ GT_CELLS = 64
 #: counted (module docstring, **Rewards**)
 SHAPING_DISTANCE = ARENA_SIZE
 GRID_MARGIN = 1.024  # grids cover the arena plus 2.4 %, as Push Block: cells of 0.8 and 0.4
+_NO_DISCS = np.zeros((0, 5))  # the moving footprints are all boxes
 
 
 def _speed_range(x):
@@ -259,11 +260,44 @@ class DungeonEscapeEnv(ArenaEnv):
         discs = [("pillar", c, PILLAR_RADIUS) for c in self.pillars]
         return Footprints.build(self.KINDS, boxes, discs)
 
+    def _moving_bodies(self):
+        return [] if self._dragon is None else [self._dragon]
+
+    def _packed_footprints(self, agent_poses):
+        """The agents', the dragon's and the key's boxes, rows in the order of the pose read
+        (agents, then the dragon), then the key: only their poses are written each step."""
+        self._read_poses()
+        key_state = (self._key_carrier, self._key_position)
+        if getattr(self, "_packed_layout", None) is not self._layout_key or \
+                self._packed_key_state != key_state:
+            live = self._pose_agents
+            rows = [(0.0, 0.0, 0.0, self.AGENT_SIZE / 2, self.KINDS.index("agent"), i)
+                    for i in live]
+            if self._dragon is not None:
+                rows.append((0.0, 0.0, 0.0, DRAGON_SIZE / 2, self._DRAGON_KIND, -1))
+            if self._key_position is not None:
+                rows.append((*self._key_position, 0.0, KEY_SIZE / 2, self._KEY_KIND, -1))
+            elif self._key_carrier is not None:
+                rows.append((0.0, 0.0, 0.0, KEY_SIZE / 2, self._KEY_KIND, -1))
+            r = np.array(rows, dtype=np.float64).reshape(-1, 6)
+            self._packed_boxes = np.column_stack([r[:, :4], r[:, 3:]])
+            self._packed_layout, self._packed_key_state = self._layout_key, key_state
+        boxes = self._packed_boxes
+        n_live = len(self._pose_agents)
+        read = self._pose_read
+        boxes[:n_live, 0:3] = read[:n_live]
+        if self._dragon is not None:
+            boxes[n_live, 0:2] = read[n_live, 0:2]  # the dragon's footprint never turns
+        if self._key_carrier is not None:
+            boxes[-1, 0:3] = agent_poses[self._key_carrier]
+        return boxes, _NO_DISCS
+
     def _dynamic_footprints(self, agent_poses):
         agents = self._agent_parts(agent_poses)
         extra = []  # (x, y, half side, angle, kind) of the dragon and the key
         if self._dragon is not None:
-            x, y = self._dragon.position
+            self._read_poses()
+            x, y = self._moving_poses[0, :2]
             extra.append((x, y, DRAGON_SIZE / 2, 0.0, self._DRAGON_KIND))
         if self._key_carrier is not None:
             x, y, heading = agent_poses[self._key_carrier]

@@ -150,6 +150,7 @@ SPAWN_ATTEMPTS = 200  # layouts tried before giving up
 RL_ROWS, RL_COLS = 32, 64  # the paper's Table 1 (32 x 64)
 GT_ROWS, GT_COLS = 64, 128  # design notes: Grid sensors
 GRID_MARGIN = 1.024  # grids cover the arena plus 2.4 % so the walls show at the edges
+_NO_BOXES = np.zeros((0, 7))  # the moving footprints are all discs
 
 #: the six pieces of walls and floor, in the order of ``env.piece_colors``.
 PIECES = ("north_wall", "south_wall", "west_wall", "east_wall", "west_floor", "east_floor")
@@ -402,7 +403,6 @@ class PlanarConstructionEnv(ArenaEnv):
                                    friction_force=PUCK_FRICTION_FORCE,
                                    friction_torque=PUCK_FRICTION_TORQUE, collision_type=CT_PUCK)
             for p in pucks]
-        self._puck_ids = np.array([body.id for body in self._pucks], dtype=np.int64)
         self.placed = np.zeros(self.n_pucks, dtype=bool)
         self._potential = self.shaping_potential(pucks)
         self._puck_radius = np.full(self.n_pucks, PUCK_RADIUS)
@@ -491,6 +491,30 @@ class PlanarConstructionEnv(ArenaEnv):
         discs = [("target", tuple(t), TARGET_RADIUS) for t in self.targets]
         return Footprints.build(self.KINDS, boxes, discs)
 
+    def _moving_bodies(self):
+        return self._pucks
+
+    def _packed_footprints(self, agent_poses):
+        """The agents' and pucks' discs, rows in the order of the pose read (agents, then the
+        pucks): only their centres are written each step (and the pucks' kinds when one is
+        placed)."""
+        self._read_poses()
+        if getattr(self, "_packed_layout", None) is not self._layout_key or \
+                self._packed_placed is not self.placed:
+            live = self._pose_agents
+            n = len(live) + self.n_pucks
+            discs = np.empty((n, 5))
+            discs[:len(live), 2] = self.AGENT_SIZE
+            discs[:len(live), 3] = self.KINDS.index("agent")
+            discs[:len(live), 4] = live
+            discs[len(live):, 2] = self._puck_radius
+            discs[len(live):, 3] = np.where(self.placed, self._k_placed, self._k_puck)
+            discs[len(live):, 4] = -1.0
+            self._packed_discs = discs
+            self._packed_layout, self._packed_placed = self._layout_key, self.placed
+        self._packed_discs[:, 0:2] = self._pose_read[:, 0:2]
+        return _NO_BOXES, self._packed_discs
+
     def _dynamic_footprints(self, agent_poses):
         agents = self._agent_parts(agent_poses)
         cat = np.concatenate
@@ -526,11 +550,8 @@ class PlanarConstructionEnv(ArenaEnv):
         """``(n_pucks, 2)`` centres of the pucks (placed ones included), read once per
         decision like :meth:`~hevbook.envs.base.ArenaEnv.agent_poses` (the rules, the grids and a
         heuristic share it)."""
-        key = (self._world, self.num_steps)
-        if getattr(self, "_puck_key", None) != key:
-            self._puck_key = key
-            self._puck_xy = self._world.body_poses(self._puck_ids)[:, :2]
-        return self._puck_xy.copy()
+        self._read_poses()
+        return self._moving_poses[:, :2].copy()
 
     def shaping_potential(self, pucks=None) -> float:
         """The potential of the puck-progress reward (module docstring, **Rewards**): minus

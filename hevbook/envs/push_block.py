@@ -60,6 +60,7 @@ GOAL_CLEARANCE = 0.25  # design: the least gap between a new block's corners and
 RL_CELLS = 32
 GT_CELLS = 64
 GRID_MARGIN = 1.024  # grids cover the arena plus 2.4 % so the walls show at the edges
+_NO_DISCS = np.zeros((0, 5))  # Push Block has no disc footprints
 
 
 def _block_counts(x):
@@ -227,6 +228,9 @@ class PushBlockEnv(ArenaEnv):
         boxes.append(("goal", self.goal[0], self.goal[1], 0.0))
         return Footprints.build(self.KINDS, boxes)
 
+    def _moving_bodies(self):
+        return [body for body, _ in self.blocks.values()]
+
     def _dynamic_footprints(self, agent_poses):
         agents = self._agent_parts(agent_poses)
         if not self.blocks:
@@ -234,10 +238,10 @@ class PushBlockEnv(ArenaEnv):
         if self._block_arrays is None:  # the blocks change only when one scores
             sizes = np.array([size for _, size in self.blocks.values()], dtype=np.float64)
             self._block_arrays = (np.repeat(sizes[:, None] / 2, 2, axis=1),
-                                  np.array([self.KINDS.index(f"block{int(k)}") for k in sizes]),
-                                  np.array([b.id for b, _ in self.blocks.values()], np.int64))
-        half, kind, ids = self._block_arrays
-        blocks = self._world.body_poses(ids)
+                                  np.array([self.KINDS.index(f"block{int(k)}") for k in sizes]))
+        half, kind = self._block_arrays
+        self._read_poses()
+        blocks = self._moving_poses
         cat = np.concatenate
         return Footprints(
             self.KINDS, box_center=cat([blocks[:, :2], agents["box_center"]]),
@@ -245,6 +249,25 @@ class PushBlockEnv(ArenaEnv):
                                                                     agents["box_angle"]]),
             box_kind=cat([kind, agents["box_kind"]]),
             box_agent=cat([np.full(len(kind), -1), agents["box_agent"]]))
+
+    def _packed_footprints(self, agent_poses):
+        """The agents' and blocks' boxes, rows in the order of the pose read (agents, then
+        :meth:`_moving_bodies`): only their poses are written each step."""
+        self._read_poses()
+        if getattr(self, "_packed_layout", None) is not self._layout_key:
+            live = self._pose_agents
+            half = [self.AGENT_SIZE / 2] * len(live) + [size / 2 for _, size in
+                                                       self.blocks.values()]
+            kind = [self.KINDS.index("agent")] * len(live) + [
+                self.KINDS.index(f"block{size}") for _, size in self.blocks.values()]
+            boxes = np.empty((len(half), 7))
+            boxes[:, 3] = boxes[:, 4] = half
+            boxes[:, 5] = kind
+            boxes[:, 6] = -1.0
+            boxes[:len(live), 6] = live
+            self._packed_boxes, self._packed_layout = boxes, self._layout_key
+        self._packed_boxes[:, 0:3] = self._pose_read
+        return self._packed_boxes, _NO_DISCS
 
     # -- rules ------------------------------------------------------------------------------
     def _resolve_events(self):

@@ -17,11 +17,22 @@ Objects are *footprints*: oriented boxes and discs on the floor, each of a *kind
 (:ref:`design notes <design-grid-sensors>`), which is decided exactly with the separating-axis
 test of the square cell against the
 box (or the clamped distance to the disc). The test is convex, so within one grid row the covered
-cells form one interval whose ends have a closed form: the rasteriser computes, for every
-(pose, footprint, row), that interval with numpy and writes the covered cells in one fancy
-assignment; in large scenes, small footprints are computed over a window of rows around them
-only. No Python loop runs over cells, rows or footprints, and all agents' grids are drawn in one
-call.
+cells form one interval whose ends have a closed form.
+
+Two implementations compute the same grids, chosen by :class:`GridSensor`'s ``backend``:
+
+* ``"numba"`` (the default): compiled kernels (:mod:`hevbook.sensors.raster_kernels`) draw every
+  observer's grid of a scene in one call. They loop over poses, footprints and only the rows a
+  footprint can touch, and write the final channels directly. Static footprints are packed once
+  per episode (and, in the world frame, drawn once); environments hand their moving footprints
+  over as packed arrays (:meth:`GridSensor.observe_packed`).
+* ``"numpy"``, the reference: :func:`rasterize` computes, for every (pose, footprint, row), the
+  interval with numpy and writes the covered cells in one fancy assignment; in large scenes,
+  small footprints are computed over a window of rows around them only. No Python loop runs over
+  cells, rows or footprints, and all agents' grids are drawn in one call.
+
+Both use the same floating-point operations in the same order, and the tests check that their
+grids are identical over thousands of random scenes in every env and frame.
 
 Channels map kinds to values, for example ``Channel("block", {"block1": 1/3, "block2": 2/3,
 "block3": 1.0})``; where footprints of one channel overlap, the largest value wins. Agents are
@@ -35,8 +46,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .raster_kernels import BOX_COLUMNS, DISC_COLUMNS, FRAME_CODES, observe_grids
+
 FRAMES = ("world", "ego", "ego_forward")
 AGENT_CHANNELS = ("self", "allies", "agent")
+#: the implementations of :meth:`GridSensor.observe`: compiled kernels, and the numpy reference
+BACKENDS = ("numba", "numpy")
 #: footprints whose half extent along the rows is below this many cells get a window of rows
 _WINDOW_MAX_EXTENT = 6.0
 #: windows are used only where whole-grid interval arrays would hold at least this many rows
@@ -71,6 +86,8 @@ class Channel:
 _NO_CENTER = np.zeros((0, 2))
 _NO_VALUE = np.zeros(0)
 _NO_INDEX = np.zeros(0, dtype=np.int64)
+_NO_BOXES = np.zeros((0, BOX_COLUMNS))
+_NO_DISCS = np.zeros((0, DISC_COLUMNS))
 
 
 @dataclass
@@ -141,6 +158,26 @@ class Footprints:
         return Footprints(kinds, *(cat([getattr(p, name) for p in parts]) for name in (
             "box_center", "box_half", "box_angle", "box_kind", "box_agent",
             "disc_center", "disc_radius", "disc_kind", "disc_agent")))
+
+    def packed(self) -> tuple[np.ndarray, np.ndarray]:
+        """The footprints as the packed float64 rows of :mod:`hevbook.sensors.raster_kernels`.
+
+        Returns:
+            ``(boxes, discs)``: boxes ``(N, 7)`` of ``x, y, angle, half_w, half_h, kind, agent``
+            and discs ``(M, 5)`` of ``x, y, radius, kind, agent``, both C-contiguous.
+        """
+        boxes = np.empty((len(self.box_angle), 7))
+        boxes[:, 0:2] = self.box_center
+        boxes[:, 2] = self.box_angle
+        boxes[:, 3:5] = self.box_half
+        boxes[:, 5] = self.box_kind
+        boxes[:, 6] = self.box_agent
+        discs = np.empty((len(self.disc_radius), 5))
+        discs[:, 0:2] = self.disc_center
+        discs[:, 2] = self.disc_radius
+        discs[:, 3] = self.disc_kind
+        discs[:, 4] = self.disc_agent
+        return boxes, discs
 
 
 _ROWS = {}
@@ -329,15 +366,22 @@ class GridSensor:
         forward_offset: how far ahead of the agent the ego-forward grid's centre lies, in world
             units; default 0.4 of the grid's length, so the agent sits a tenth of the length
             from the rear edge.
+        backend: ``"numba"`` (compiled kernels, the default) or ``"numpy"`` (the reference);
+            both give identical grids.
 
     Raises:
-        ValueError: for an unknown frame, a non-positive size, an unknown or repeated kind.
+        ValueError: for an unknown frame or backend, a non-positive size, an unknown or
+            repeated kind.
     """
 
     def __init__(self, frame: str, shape: tuple[int, int], cell_size: float, channels,
-                 kinds, center=(0.0, 0.0), forward_offset: float | None = None):
+                 kinds, center=(0.0, 0.0), forward_offset: float | None = None,
+                 backend: str = "numba"):
         if frame not in FRAMES:
             raise ValueError(f"unknown frame {frame!r}; allowed: {list(FRAMES)}")
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; allowed: {list(BACKENDS)}")
+        self.backend = backend
         shape = tuple(int(s) for s in shape)
         if len(shape) != 2 or min(shape) < 1:
             raise ValueError(f"grid shape must be two positive integers, got {shape!r}")
@@ -365,6 +409,7 @@ class GridSensor:
         # After those come one layer per agent index, from which self / allies / agent are made.
         self._kind_layer = np.full(len(self.kinds), -1, dtype=np.int64)
         self._kind_value = np.zeros(len(self.kinds), dtype=np.float64)
+        kind_channel = np.full(len(self.kinds), -1, dtype=np.int64)  # for the compiled kernels
         self._extra_layers: list[tuple[int, int]] = []  # (channel, layer)
         n_layers = len(self.channels)
         for ci, ch in enumerate(self.channels):
@@ -386,6 +431,7 @@ class GridSensor:
                         value_layer[value] = ci
                 self._kind_layer[k] = value_layer[value]
                 self._kind_value[k] = value
+                kind_channel[k] = ci
         self._n_value_layers = n_layers
         self._agent_channels = {c.name: i for i, c in enumerate(self.channels)
                                 if c.name in AGENT_CHANNELS}
@@ -398,6 +444,19 @@ class GridSensor:
                 layer_value[layer] = self._kind_value[k]
         self._layer_value = layer_value
         self._scaled = bool((layer_value != 1.0).any())
+        # The compiled kernels' description of this sensor (raster_kernels.observe_grids).
+        agents_drawn = bool(self._agent_channels) and "agent" in self.kinds
+        self._kernel_config = np.array(
+            [FRAME_CODES[frame], shape[0], shape[1], len(self.channels),
+             self.kinds.index("agent") if agents_drawn else -1,
+             *(self._agent_channels.get(name, -1) for name in AGENT_CHANNELS),
+             *kind_channel], dtype=np.int64)
+        self._kernel_values = self._kind_value.astype(np.float32)
+        self._kernel_geometry = np.array([self.cell_size, self.forward_offset, *self.center[:2]],
+                                         dtype=np.float64)
+        self._no_base = np.zeros((0, *shape), dtype=np.float32)
+        self._packed_static = None  # (static, boxes, discs, base) of the last static passed
+        self._observer_arrays: dict[tuple, np.ndarray] = {}
 
     @property
     def n_channels(self) -> int:
@@ -488,14 +547,116 @@ class GridSensor:
             ``(len(observers), C, H, W)`` float32.
 
         Raises:
-            ValueError: when the footprints' kinds differ from the sensor's.
+            ValueError: when the footprints' kinds differ from the sensor's, or for an observer
+                outside ``[0, n_agents - 1]``.
         """
         if footprints.kinds != self.kinds:
             raise ValueError(f"footprint kinds {footprints.kinds} differ from the sensor's "
                              f"{self.kinds}")
+        if static is not None and static.kinds != self.kinds:
+            raise ValueError(f"static footprint kinds {static.kinds} differ from the sensor's "
+                             f"{self.kinds}")
+        if self.backend == "numba":
+            for part in (footprints, static):
+                if part is None:
+                    continue
+                for kind in (part.box_kind, part.disc_kind):
+                    if kind.size and not 0 <= kind.min() <= kind.max() < len(self.kinds):
+                        raise ValueError(f"footprint kind indices must be in "
+                                         f"[0, {len(self.kinds) - 1}], got {kind.tolist()}")
+            boxes, discs = footprints.packed()
+            return self.observe_packed(boxes, discs, agent_poses, observers, static)
+        return self._observe_reference(footprints, agent_poses, observers, static)
+
+    def observe_packed(self, boxes: np.ndarray, discs: np.ndarray, agent_poses: np.ndarray,
+                       observers=None, static: Footprints | None = None) -> np.ndarray:
+        """:meth:`observe` of footprints already packed (:meth:`Footprints.packed`), with the
+        compiled kernels whatever the backend: what the environments call each step.
+
+        Args:
+            boxes: ``(N, 7)`` float64 packed boxes (the moving ones, when ``static`` is given).
+            discs: ``(M, 5)`` float64 packed discs.
+            agent_poses: ``(n_agents, 3)`` pose of every agent index.
+            observers: agent indices to observe for, default all.
+            static: footprints that do not move during an episode; they are packed (and, in
+                the world frame, drawn) once while the same object is passed.
+
+        Returns:
+            ``(len(observers), C, H, W)`` float32.
+
+        Raises:
+            ValueError: for an observer outside ``[0, n_agents - 1]`` or arrays of the wrong
+                shape.
+        """
+        if not (type(agent_poses) is np.ndarray and agent_poses.dtype == np.float64
+                and agent_poses.ndim == 2 and agent_poses.flags.c_contiguous):
+            agent_poses = np.ascontiguousarray(agent_poses, dtype=np.float64).reshape(-1, 3)
+        n_agents = agent_poses.shape[0]
+        if agent_poses.shape[1] != 3:
+            raise ValueError(f"agent_poses must be (n_agents, 3), got {agent_poses.shape}")
+        observers = self._observer_array(observers, n_agents)
+        if boxes.ndim != 2 or boxes.shape[1] != 7 or discs.ndim != 2 or discs.shape[1] != 5:
+            raise ValueError(f"packed boxes must be (N, 7) and discs (M, 5), got {boxes.shape} "
+                             f"and {discs.shape}")
+        if not (boxes.dtype == np.float64 and boxes.flags.c_contiguous):
+            boxes = np.ascontiguousarray(boxes, dtype=np.float64)
+        if not (discs.dtype == np.float64 and discs.flags.c_contiguous):
+            discs = np.ascontiguousarray(discs, dtype=np.float64)
+        if static is None:
+            static_boxes, static_discs, base = _NO_BOXES, _NO_DISCS, self._no_base
+        else:
+            if self._packed_static is None or self._packed_static[0] is not static:
+                self._packed_static = (static, *self._pack_static(static))
+            _, static_boxes, static_discs, base = self._packed_static
+        return observe_grids(agent_poses, observers, base, static_boxes, static_discs, boxes,
+                             discs, self._kernel_config, self._kernel_values,
+                             self._kernel_geometry)
+
+    def _observer_array(self, observers, n_agents: int) -> np.ndarray:
+        """``observers`` (``None``: all) as a checked int64 array; lists and tuples of indices,
+        what the envs pass, are converted once and remembered."""
+        if isinstance(observers, (list, tuple)):
+            key = (n_agents, *observers)
+        elif observers is None:
+            key = (n_agents, None)
+        else:
+            key = None
+        array = self._observer_arrays.get(key) if key is not None else None
+        if array is not None:
+            return array
+        if observers is None:
+            array = np.arange(n_agents, dtype=np.int64)
+        else:
+            array = np.asarray(observers, dtype=np.int64).reshape(-1)
+            if array.size and not 0 <= array.min() <= array.max() < n_agents:
+                raise ValueError(f"observers must be agent indices in [0, {n_agents - 1}], got "
+                                 f"{array.tolist()}")
+        if key is not None and len(self._observer_arrays) < 256:
+            self._observer_arrays[key] = array
+        return array
+
+    def _pack_static(self, static: Footprints):
+        """Packed static footprints, or in the world frame (when they hold no agents) their
+        drawing, which every later grid starts from."""
+        boxes, discs = static.packed()
+        agent_kind = self._kernel_config[4]
+        if self.frame != "world" or (agent_kind >= 0 and (
+                (static.box_kind == agent_kind).any() or (static.disc_kind == agent_kind).any())):
+            return boxes, discs, self._no_base
+        base = observe_grids(np.zeros((1, 3)), np.zeros(1, dtype=np.int64), self._no_base,
+                             _NO_BOXES, _NO_DISCS, boxes, discs, self._kernel_config,
+                             self._kernel_values, self._kernel_geometry)[0]
+        return _NO_BOXES, _NO_DISCS, base
+
+    def _observe_reference(self, footprints: Footprints, agent_poses: np.ndarray, observers,
+                           static: Footprints | None) -> np.ndarray:
+        """The numpy reference of :meth:`observe` (``backend="numpy"``)."""
         agent_poses = np.asarray(agent_poses, dtype=np.float64).reshape(-1, 3)
         n_agents = agent_poses.shape[0]
         observers = np.arange(n_agents) if observers is None else np.asarray(observers, int)
+        if observers.size and not 0 <= observers.min() <= observers.max() < n_agents:
+            raise ValueError(f"observers must be agent indices in [0, {n_agents - 1}], got "
+                             f"{observers.tolist()}")
         n_obs = len(observers)
         C = self.n_channels
         first_agent = self._n_value_layers
