@@ -289,6 +289,18 @@ def _cmd_experiment(args) -> int:
         raise ValueError(f"--threads must be a positive integer, got {args.threads}")
     if sum(map(bool, (args.list, args.run, args.summary, args.cost, args.examples))) > 1:
         raise ValueError("--list, --run, --summary, --cost and --examples go one at a time")
+    if args.ray is not None:
+        given = [name for name, on in (("--jobs", args.jobs is not None), ("--list", args.list),
+                                       ("--run", args.run), ("--summary", args.summary),
+                                       ("--cost", args.cost), ("--examples", args.examples))
+                 if on]
+        if given:
+            raise ValueError(f"--ray does not go with {' or '.join(given)}: it runs every "
+                             f"unfinished run on the cluster, as many at once as the cluster "
+                             f"has CPUs (--list prints the commands instead)")
+    if args.retries is not None and args.ray is None:
+        raise ValueError(f"--retries {args.retries} is for --ray (a local run is resumed by "
+                         f"running the command again)")
     if args.examples:
         if args.kind != "perception":
             raise ValueError(f"--examples is for the perception grid, not {args.kind!r}")
@@ -323,8 +335,30 @@ def _cmd_experiment(args) -> int:
             results, experiments.find_run(args.kind, profile, args.run))
         print(f"experiment {args.kind}: {args.run} finished; result in {stored}")
         return 0 if result else 1
-    if not args.summary:
-        out = experiments.run_grid(args.kind, profile, jobs=args.jobs, only=args.only,
+    if args.ray is not None:
+        from .experiments import cluster
+
+        try:
+            cluster.require_ray()
+        except ImportError as err:
+            print(f"hevbook experiment: {err}", file=sys.stderr)
+            return 2
+        out = cluster.run_grid_on_ray(
+            args.kind, profile, address=args.ray or None, only=args.only, work_dir=work,
+            results_dir=results, threads=args.threads,
+            retries=cluster.DEFAULT_RETRIES if args.retries is None else args.retries,
+            progress=not args.no_progress)
+        nodes = ", ".join(f"{node}: {n}" for node, n in sorted(out["nodes"].items()))
+        print(f"experiment {args.kind} on Ray: {len(out['finished'])} runs finished, "
+              f"{len(out['skipped'])} were done already, {len(out['failed'])} failed, "
+              f"{len(out['retried'])} submitted again after their worker died"
+              + (f"; finished per node: {nodes}; {out['seconds']:.1f} s" if nodes else "")
+              + "".join(f"\n  {k}: {v}" for k, v in out["failed"].items()))
+        if out["failed"]:
+            return 1
+    elif not args.summary:
+        out = experiments.run_grid(args.kind, profile,
+                                   jobs=1 if args.jobs is None else args.jobs, only=args.only,
                                    work_dir=work, results_dir=results, threads=args.threads,
                                    progress=not args.no_progress)
         print(f"experiment {args.kind}: {len(out['finished'])} runs finished, "
@@ -579,8 +613,13 @@ def build_parser() -> argparse.ArgumentParser:
                        "and the closed loop: run them, list them, summarise them",
                        description="The (env x frame x seed) grid of one kind of experiment, "
                        "resumable: with no option, run every unfinished run (--jobs at a time) "
-                       "and summarise; --list prints one command per run for another "
-                       "scheduler; --run runs one; --summary only summarises the results there.")
+                       "and summarise; --ray runs them as tasks on a Ray cluster instead (pip "
+                       "install 'hevbook[cluster]'); --list prints one command per run for "
+                       "another scheduler; --run runs one; --summary only summarises the results "
+                       "there.  Examples: hevbook experiment marl --jobs 2;  hevbook experiment "
+                       "marl --ray HEAD_IP:6379  (from a node of the cluster, with the cluster's "
+                       "token in the file RAY_AUTH_TOKEN_PATH names; the results land in this "
+                       "checkout's results/).")
     p.add_argument("kind", choices=["perception", "marl", "loop"], help="which grid")
     p.add_argument("--profile", default=None,
                    help="ci, book or paper (default: $HEVBOOK_PROFILE, else book)")
@@ -588,7 +627,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", default=None, metavar="ID", help="run one run of the grid, by id")
     p.add_argument("--only", default=None, metavar="GLOB",
                    help="only runs whose id matches, e.g. 'marl/push_block/*'")
-    p.add_argument("--jobs", type=int, default=1, help="runs at once (default 1)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="runs at once on this machine (default 1)")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="submit each unfinished run as a task to the Ray cluster at ADDRESS "
+                        "(HOST:PORT of its head; without ADDRESS: $RAY_ADDRESS, else the cluster "
+                        "started last on this machine, else a new one here): a CPU a thread, a "
+                        "GPU for the paper profile's perception and loop runs; results are sent "
+                        "back and written here")
+    p.add_argument("--retries", type=int, default=None, metavar="N",
+                   help="--ray: submit a run whose worker or node died again up to N times, "
+                        "resuming from its checkpoint (default 2)")
     p.add_argument("--summary", action="store_true",
                    help="only summarise the finished runs into the table")
     p.add_argument("--cost", action="store_true", help="estimate the grid's CPU-hours and stop")

@@ -552,6 +552,39 @@ def run_command(run, work_dir: str | None = None, results_dir: str | None = None
     return cmd
 
 
+def run_log_path(work_dir: str, run) -> str:
+    """Where a run's output goes when a scheduler of hevbook starts it: ``WORK/logs/ID.log``,
+    with the id's slashes as underscores (each start appends a header line to it).
+
+    Args:
+        work_dir: the work directory.
+        run: the run.
+    """
+    return os.path.join(work_dir, "logs", run.id.replace("/", "_") + ".log")
+
+
+def unfinished_runs(kind: str, profile: str, results_dir: str,
+                    only: str | None = None) -> tuple[list, list[str]]:
+    """The runs of a grid a scheduler still has to start, and the ids of those already done.
+
+    Args:
+        kind: ``"perception"``, ``"marl"`` or ``"loop"``.
+        profile: the grid's profile.
+        results_dir: the results directory (a run with a result there for its config is done).
+        only: a glob on run ids, or ``None`` for all.
+
+    Returns:
+        ``(pending runs in grid order, ids of the finished runs)``.
+    """
+    pending, done = [], []
+    for run in grid(kind, profile, only):
+        if read_result(results_dir, run) is None:
+            pending.append(run)
+        else:
+            done.append(run.id)
+    return pending, done
+
+
 def run_grid(kind: str, profile: str, jobs: int = 1, only: str | None = None,
              work_dir: str | None = None, results_dir: str | None = None,
              threads: int = 1, progress: bool = True) -> dict:
@@ -583,16 +616,15 @@ def run_grid(kind: str, profile: str, jobs: int = 1, only: str | None = None,
         raise ValueError(f"jobs must be a positive integer, got {jobs!r}")
     work_dir = work_dir or default_work_dir(profile)
     results_dir = results_dir or default_results_dir(profile)
-    runs = grid(kind, profile, only)
-    skipped = [r.id for r in runs if read_result(results_dir, r) is not None]
-    pending = [r for r in runs if r.id not in set(skipped)]
+    pending, skipped = unfinished_runs(kind, profile, results_dir, only)
     finished, failed, active = [], {}, {}
-    bar = tqdm(total=len(runs), initial=len(skipped), desc=f"{kind} grid ({profile})",
-               unit="run", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=len(pending) + len(skipped), initial=len(skipped),
+               desc=f"{kind} grid ({profile})", unit="run", disable=not progress,
+               dynamic_ncols=True)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
 
     def start(run):
-        log_path = os.path.join(work_dir, "logs", run.id.replace("/", "_") + ".log")
+        log_path = run_log_path(work_dir, run)
         os.makedirs(os.path.dirname(log_path), exist_ok=True)
         cmd = [sys.executable, "-m", "hevbook"] + run_command(
             run, work_dir, results_dir, threads)[1:] + ["--no-progress"]
