@@ -97,13 +97,14 @@ sphinx:
     # animations' outputs: the pages load nothing from outside the book (see its docstring)
     hevbook_offline: book/api/_ext
   # `config:` below is merged into jupyter-book's settings, not put over them, so that
-  # html_theme_options adds to the theme options jupyter-book derives from this file.
+  # html_context adds to what jupyter-book derives from this file.
   recursive_update: true
   config:
     numfig: true
-    # pydata-sphinx-theme's light/dark mode when the reader has chosen none: without it the
-    # theme logs "Got invalid theme mode" (a console error) on a reader's first visit.
-    html_theme_options:
+    # pydata-sphinx-theme's light/dark mode when the reader has chosen none (a template
+    # variable, so html_context): without it the theme logs "Got invalid theme mode: ." (a
+    # console error) on a reader's first visit.
+    html_context:
       default_mode: auto
     # Markdown printed by code cells (IPython's Markdown) is parsed as MyST, like the pages:
     # its pipe tables become tables and its $...$ becomes math. myst-nb's default,

@@ -14,8 +14,9 @@ For every page of the table of contents (the root page also through ``index.html
   every entry ignored is still printed;
 * fails on a Markdown table that reached the page as text instead of a table: a line of the
   page's visible text (outside ``<pre>`` and ``<code>``) that is a row ``| ... |`` followed by
-  a separator line ``|---|---|`` (as code cells that print Markdown showed before their
-  output was parsed as MyST), or a separator run ``|---|---|`` within a line;
+  a separator line ``|---|---|`` (which docutils prints as ``|—|—|``, em dashes: so code
+  cells that print Markdown showed their tables before that output was parsed as MyST), or
+  a separator run ``|---|---|`` within a line;
 * fails on TeX source in the page's visible text (outside ``<pre>`` and ``<code>``, after
   MathJax ran): math delimiters ``\(``, ``\)``, ``\[``, ``\]``, ``$$`` or ``$...$`` around
   a formula, or a TeX command such as ``\frac`` or ``\mathbf``, which mean the math was not
@@ -274,10 +275,13 @@ return !!(document.getElementById(name) || document.getElementsByName(name).leng
 
 #: a Markdown table row: a line that starts and ends with a pipe
 _TABLE_ROW = re.compile(r"^\s*\|.*\|\s*$")
+#: one cell of a Markdown table's separator line: ---, :---:, ---: or, as docutils' smart
+#: quotes print "---" in a paragraph, an em dash
+_SEPARATOR_CELL = r"\s*:?(?:-{3,}|[\u2013\u2014][\u2013\u2014-]*):?\s*"
 #: a Markdown table's separator line: | --- | :---: | ---: |
-_TABLE_SEPARATOR = re.compile(r"^\s*\|?(\s*:?-{3,}:?\s*\|)+(\s*:?-{3,}:?\s*)?$")
+_TABLE_SEPARATOR = re.compile(rf"^\s*\|?({_SEPARATOR_CELL}\|)+({_SEPARATOR_CELL})?$")
 #: two or more separator cells within one line of text (a table flowed into a paragraph)
-_TABLE_SEPARATOR_RUN = re.compile(r"(\|\s*:?-{3,}:?\s*){2,}\|")
+_TABLE_SEPARATOR_RUN = re.compile(rf"(\|{_SEPARATOR_CELL}){{2,}}\|")
 #: TeX that MathJax would have replaced: delimiters, display dollars, $...$ around a formula
 #: (no space just inside either dollar, so "$5 and $6" is not one), and the commands the
 #: book's mathematics uses most
@@ -303,12 +307,13 @@ def raw_markdown_tables(prose: str) -> list[str]:
     """
     found: list[str] = []
     lines = prose.splitlines()
-    for row, nxt in zip(lines, lines[1:]):
-        if _TABLE_ROW.match(row) and _TABLE_SEPARATOR.match(nxt):
-            found.append(" ".join(row.split())[:100])
-    if not found:
-        for match in _TABLE_SEPARATOR_RUN.finditer(prose):
-            found.append(_snippet(prose, match.start(), match.end()))
+    for i, line in enumerate(lines):
+        nxt = lines[i + 1] if i + 1 < len(lines) else ""
+        if _TABLE_ROW.match(line) and _TABLE_SEPARATOR.match(nxt):
+            found.append(" ".join(line.split())[:100])  # the header row of a table
+        elif (match := _TABLE_SEPARATOR_RUN.search(line)) is not None \
+                and not (i > 0 and _TABLE_ROW.match(lines[i - 1]) and _TABLE_SEPARATOR.match(line)):
+            found.append(_snippet(line, match.start(), match.end()))  # a table in one line
     return list(dict.fromkeys(found))
 
 

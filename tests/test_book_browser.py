@@ -117,7 +117,9 @@ def _tiny_book(root: Path, broken: bool) -> tuple[Path, Path]:
         chapter += [
             _animation_html(1),
             # Markdown printed by a code cell and parsed as CommonMark, which has no tables
-            "<p>| dataset | world | ego |\n|---|---|---|\n| push_block | 0.9 | 0.6 |</p>",
+            # (docutils' smart quotes turn its "---" into em dashes)
+            "<p>| dataset | world | ego |\n|\u2014|\u2014|\u2014|\n| push_block | 0.9 | 0.6 |</p>",
+            "<p>| frame | IoU | |---|---| | world | 0.9 |</p>",  # the same, flowed into one line
             # mathematics that MathJax did not typeset
             '<p>The rotation <span class="math notranslate nohighlight">\\(\\mathbf{R}_k\\)'
             "</span> is known.</p>",
@@ -160,8 +162,10 @@ def test_check_finds_what_a_reader_would(tmp_path):
     assert "a Markdown table shown as text, not as a table: '| dataset | world | ego |'" \
         in failures
     assert "TeX source shown as text (math not typeset): \\mathbf in" in failures
+    assert "a Markdown table shown as text, not as a table: '| frame | IoU | |---|---|" \
+        in failures
     # the table inside <pre> and the TeX inside <code> of the intact page are not reported
-    assert failures.count("Markdown table shown as text") == 1
+    assert failures.count("Markdown table shown as text") == 2
     assert "/_images/missing.png, which the book answers with 404" in failures
 
 
