@@ -3,6 +3,7 @@
 import json
 import os
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -353,3 +354,108 @@ def test_the_command_lists_runs_estimates_and_refuses_bad_input(tmp_path, capsys
     assert main(["experiment", "perception", "--profile", "ci", "--examples", "--work",
                  str(tmp_path / "work"), "--results", str(tmp_path)]) == 0
     assert "wrote 0 example files" in capsys.readouterr().out
+
+
+# -- the grid on Ray: the parts that need no cluster (tests/test_cluster.py runs one) ----------
+
+
+def _store_finished(results, run):
+    """A result file that read_result takes for ``run``'s."""
+    from hevbook.experiments.runner import _plain, result_path
+
+    path = result_path(results, run)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump({"id": run.id, "run": _plain(run.to_dict())}, f)
+
+
+def test_ray_submits_the_unfinished_runs_with_a_cpu_a_thread_or_a_gpu_in_paper(tmp_path):
+    from hevbook.experiments import cluster
+    from hevbook.experiments.runner import unfinished_runs
+
+    results = str(tmp_path)
+    runs = experiments.grid("marl", "ci", "marl/push_block/*")
+    _store_finished(results, runs[1])
+    pending, done = unfinished_runs("marl", "ci", results, "marl/push_block/*")
+    assert [r.id for r in pending] == [r.id for r in runs if r is not runs[1]]  # grid order
+    assert done == [runs[1].id]
+    assert cluster.task_resources(runs[0]) == {"num_cpus": 1, "num_gpus": 0}
+    assert cluster.task_resources(runs[0], threads=4) == {"num_cpus": 4, "num_gpus": 0}
+    for kind, gpus in (("perception", 1), ("loop", 1), ("marl", 0)):
+        assert cluster.task_resources(experiments.grid(kind, "paper")[0])["num_gpus"] == gpus
+        assert cluster.task_resources(experiments.grid(kind, "book")[0])["num_gpus"] == 0
+    with pytest.raises(ValueError, match="threads must be a positive integer, got 0"):
+        cluster.task_resources(runs[0], threads=0)
+    # what a closed-loop run reads before it decides what to write: its own result, and its
+    # team's and its model's (under loop-models/, with the seed-0 model's examples)
+    loop = experiments.grid("loop", "ci")[0]
+    assert cluster.result_files(loop) == [
+        loop.id + ".json", loop.team.id + ".json",
+        os.path.join("loop-models", loop.perception.id + ".json"),
+        os.path.join("loop-models", loop.perception.id + "-examples.npz")]
+
+
+def test_ray_results_are_written_here_unless_another_run_wrote_them_first(tmp_path):
+    from hevbook.experiments.cluster import store_files
+
+    results = tmp_path / "results"
+    (results / "old").mkdir(parents=True)
+    (results / "old" / "stale.json").write_bytes(b"stale")
+    (results / "theirs.json").write_bytes(b"written by another run meanwhile")
+    before = {"old/stale.json": b"stale"}  # what the task was given; theirs.json was missing
+    files = {"marl/a/seed0.json": b"new", "old/stale.json": b"fresh", "theirs.json": b"mine"}
+    assert store_files(str(results), files, before) == ["marl/a/seed0.json", "old/stale.json"]
+    assert (results / "marl" / "a" / "seed0.json").read_bytes() == b"new"
+    assert (results / "old" / "stale.json").read_bytes() == b"fresh"
+    assert (results / "theirs.json").read_bytes() == b"written by another run meanwhile"
+    assert not [p for p in results.rglob("*") if p.name.startswith(".")]  # no temporary left
+    for bad in ("../outside.json", "/etc/x.json", "."):
+        with pytest.raises(ValueError, match="relative path inside the results directory"):
+            store_files(str(results), {bad: b"x"}, {})
+    assert not (tmp_path / "outside.json").exists()
+
+
+def test_a_ray_task_runs_into_its_own_results_and_sends_back_what_it_wrote(tmp_path):
+    from hevbook.experiments.cluster import read_files, result_files, run_task, store_files
+
+    work, results = str(tmp_path / "work"), str(tmp_path / "results")
+    run = experiments.find_run("marl", "ci", "marl/dungeon_escape/world/seed0")
+    out = run_task("marl", "ci", run.id, work, {}, attempt=1)
+    assert out["found"] == {"agent_steps": 0} and out["attempt"] == 1
+    assert list(out["files"]) == [run.id + ".json"]
+    assert experiments.read_result(results, run) is None  # nothing written here by the task
+    assert not os.path.exists(os.path.join(work, "ray-results", run.id))  # nor left behind
+    assert store_files(results, out["files"], {}) == [run.id + ".json"]
+    stored = experiments.read_result(results, run)
+    assert stored["command"] == f"hevbook experiment marl --profile ci --run {run.id} --work {work}"
+    assert stored["train"]["agent_steps"] >= run.steps
+    with open(os.path.join(work, "logs", run.id.replace("/", "_") + ".log")) as f:
+        header = json.loads(f.readline()[len("# ray "):])
+    assert header["pid"] == os.getpid() and header["found"] == {"agent_steps": 0}
+    # given its stored result, a second attempt finds the team trained and writes nothing
+    again = run_task("marl", "ci", run.id, work, read_files(results, result_files(run)),
+                     attempt=2)
+    assert again["found"] == {"agent_steps": stored["train"]["agent_steps"]}
+    assert again["files"] == {}
+
+
+def test_the_ray_option_says_what_it_does_not_go_with(tmp_path, capsys, monkeypatch):
+    base = ["experiment", "marl", "--profile", "ci", "--results", str(tmp_path)]
+    for extra, named in ((["--jobs", "2"], "--jobs"), (["--list"], "--list"),
+                         (["--summary"], "--summary"), (["--run", "marl/x"], "--run"),
+                         (["--cost"], "--cost")):
+        assert main(base + ["--ray", "127.0.0.2:6379"] + extra) == 2
+        err = capsys.readouterr().err
+        assert f"--ray does not go with {named}: it runs every unfinished run" in err
+    assert main(base + ["--ray", "--jobs", "1", "--list"]) == 2
+    assert "--ray does not go with --jobs or --list" in capsys.readouterr().err
+    assert main(base + ["--retries", "1"]) == 2
+    assert "--retries 1 is for --ray" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "ray", None)  # as where the extra is not installed
+    assert main(base + ["--ray"]) == 2
+    assert "--ray needs Ray, an optional extra of hevbook: pip install 'hevbook[cluster]'" in \
+        capsys.readouterr().err
+    # the local pool and --list are as they were
+    assert main(base + ["--list", "--only", "marl/push_block/world/seed0"]) == 0
+    assert capsys.readouterr().out.startswith(
+        "hevbook experiment marl --profile ci --run marl/push_block/world/seed0 --results")

@@ -10,9 +10,9 @@ CPU a torch thread, and in the ``paper`` profile one GPU for the runs that train
 * it runs :func:`~hevbook.experiments.runner.execute` with the submitting checkout's work
   directory (an absolute path: on a file system all nodes share, a run retried on another node
   resumes from the checkpoint the dead attempt left; on a node's own disk it resumes there, and
-  starts again elsewhere) and with a results directory of its own, a temporary folder seeded
-  with the stored results the run reads (its own, and a closed-loop run's team and model), so
-  the runner decides what to write exactly as it would in the submitting checkout;
+  starts again elsewhere) and with a results directory of its own (``WORK/ray-results/ID``),
+  seeded with the stored results the run reads (its own, and a closed-loop run's team and
+  model), so the runner decides what to write exactly as it would in the submitting checkout;
 * it sends back every file the runner wrote there, and the driver writes each one atomically
   into the submitting checkout's results directory, unless another run wrote that file since
   the task was submitted (the first result stands, as under the runner's file locks).
@@ -36,7 +36,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 import time
 from datetime import datetime, timezone
 
@@ -250,7 +249,11 @@ def run_task(kind: str, profile: str, run_id: str, work_dir: str, inputs: dict,
               "found": work_progress(run, work_dir)}
     log_path = run_log_path(work_dir, run)
     os.makedirs(os.path.dirname(log_path), exist_ok=True)
-    scratch = tempfile.mkdtemp(prefix="hevbook-results-")
+    # the run's own results directory, in the work directory: a killed attempt's is removed
+    # by the next one
+    scratch = os.path.join(work_dir, "ray-results", run.id)
+    shutil.rmtree(scratch, ignore_errors=True)
+    os.makedirs(scratch)
     try:
         for name, data in inputs.items():
             path = os.path.join(scratch, _checked_name(name))
