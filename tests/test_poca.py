@@ -128,6 +128,17 @@ def test_the_baseline_reads_the_others_actions_but_not_its_own():
     torch.testing.assert_close(critic.baselines(features, other, present)[0, :2], b1[0, :2])
 
 
+@torch.no_grad()
+def test_value_and_baselines_in_one_pass_match_the_two_calls():
+    critic = POCACritic((5, 32, 32), (3, 3), hidden=32, embed=16, heads=2).eval()
+    features = critic.encode(torch.rand(4, 3, 5, 32, 32))
+    actions = torch.randint(0, 3, (4, 3, 2))
+    present = torch.tensor([[1, 1, 1], [1, 0, 1], [0, 1, 0], [1, 1, 0]], dtype=torch.bool)
+    value, baselines = critic.value_and_baselines(features, actions, present)
+    torch.testing.assert_close(value, critic.value(features, present))
+    torch.testing.assert_close(baselines, critic.baselines(features, actions, present))
+
+
 @pytest.mark.parametrize("name", hevbook.ENV_NAMES)
 @pytest.mark.parametrize("frame", hevbook.FRAMES)
 def test_one_update_on_every_env_and_frame(name, frame):

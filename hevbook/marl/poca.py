@@ -418,13 +418,45 @@ class POCACritic(nn.Module):
             ``(batch, agents)``; entries of absent agents are meaningless.
         """
         b, a, _ = features.shape
-        own = self.obs_entity(features)  # (b, a, e)
+        entities, present_j = self._baseline_sets(self.obs_entity(features), features, actions,
+                                                  present)
+        pooled = self.attention(entities.reshape(b * a, a, -1), present_j.reshape(b * a, a))
+        return self.head(pooled).squeeze(-1).reshape(b, a)
+
+    def value_and_baselines(self, features: torch.Tensor, actions: torch.Tensor,
+                            present: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`value` and :meth:`baselines` in one pass of the attention and the head.
+
+        The state's entity set and every agent's baseline set go through as one batch: the
+        same numbers as the two calls, in half as many (and larger) matrix products.
+
+        Args:
+            features: ``(batch, agents, hidden)`` from :meth:`encode`.
+            actions: ``(batch, agents, branches)`` integer actions.
+            present: bool ``(batch, agents)``.
+
+        Returns:
+            ``(value (batch,), baselines (batch, agents))``.
+        """
+        b, a, _ = features.shape
+        own = self.obs_entity(features)
+        entities, present_j = self._baseline_sets(own, features, actions, present)
+        sets = torch.cat([own[:, None], entities], 1)  # (b, 1 + a, a, e): the state, then each j
+        masks = torch.cat([present[:, None], present_j], 1)
+        pooled = self.attention(sets.reshape(b * (1 + a), a, -1), masks.reshape(b * (1 + a), a))
+        out = self.head(pooled).squeeze(-1).reshape(b, 1 + a)
+        return out[:, 0], out[:, 1:]
+
+    def _baseline_sets(self, own: torch.Tensor, features: torch.Tensor, actions: torch.Tensor,
+                       present: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every agent ``j``'s entity set: ``g(o_j)`` at ``j``, ``f(o_i, a_i)`` at every other
+        ``i``; ``(b, a, a, e)`` entities and their ``(b, a, a)`` presence (``j`` always)."""
+        b, a, _ = features.shape
         with_action = self.obs_action_entity(torch.cat([features, self.one_hot(actions)], -1))
         eye = torch.eye(a, dtype=torch.bool, device=features.device)  # [j, i]: i is j itself
         entities = torch.where(eye[None, :, :, None], own[:, None], with_action[:, None])
         present_j = present[:, None, :].expand(b, a, a) | eye[None]  # j itself always present
-        pooled = self.attention(entities.reshape(b * a, a, -1), present_j.reshape(b * a, a))
-        return self.head(pooled).squeeze(-1).reshape(b, a)
+        return entities, present_j
 
 
 # ------------------------------------------------------------------------------------------------
@@ -823,9 +855,9 @@ def score(critic: POCACritic, exp: Experience, gamma: float, lam: float) -> Roll
             o = torch.from_numpy(exp.obs[sl].reshape(-1, a, *obs_shape))
             m = torch.from_numpy(exp.alive[sl].reshape(-1, a))
             act = torch.from_numpy(exp.actions[sl].reshape(-1, a, branches))
-            features = critic.encode(o)
-            values[sl] = critic.value(features, m).numpy().reshape(-1, n)
-            baselines[sl] = critic.baselines(features, act, m).numpy().reshape(-1, n, a)
+            value, baseline = critic.value_and_baselines(critic.encode(o), act, m)
+            values[sl] = value.numpy().reshape(-1, n)
+            baselines[sl] = baseline.numpy().reshape(-1, n, a)
         next_values[:-1] = values[1:]
         o, m = torch.from_numpy(exp.last_obs), torch.from_numpy(exp.last_alive)
         next_values[-1] = critic.value(critic.encode(o), m).numpy()
@@ -1028,9 +1060,8 @@ def poca_update(actor: Actor, critic: POCACritic, optimizer: torch.optim.Optimiz
             ratio = torch.exp(logp - old_logp[idx][m])
             policy_loss = -torch.min(ratio * adv,
                                      ratio.clamp(1 - epsilon, 1 + epsilon) * adv).mean()
-            features = critic.encode(o)
-            value = critic.value(features, m)
-            baseline = critic.baselines(features, actions[idx], m)
+            # one encoding of the observations for the value and every baseline
+            value, baseline = critic.value_and_baselines(critic.encode(o), actions[idx], m)
             target = returns[idx]
             # the group value regresses on every live agent's return
             value_b = value[:, None].expand_as(target)
