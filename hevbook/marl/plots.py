@@ -111,7 +111,7 @@ def plot_learning_curves(groups: dict[str, Sequence[dict]], key: str = "delivere
                         alpha=0.2, lw=0)
     ax.set_xlabel(x.replace("_", " "))
     ax.set_ylabel(ylabel or key)
-    ax.legend(fontsize=8)
+    ax.legend()  # the rc font size: at the page's width (hevbook.render.figures) it is legible
     return ax
 
 

@@ -1,6 +1,7 @@
 """Two fixes to how autodoc and napoleon read the docstrings of data and attributes.
 
-Loaded by ``_config.yml`` (``sphinx: local_extensions``) for the API reference pages.
+Loaded by ``_config.yml`` (``sphinx: local_extensions``) for the API reference pages; it also
+loads ``hevbook_pages``, the directives of the book's pages that read ``_toc.yml`` and ``results/``.
 
 * napoleon reads the first line of a data or attribute docstring (a ``#:`` comment) as
   ``type: description`` whenever it holds a colon, so ``#: turn rate (200 deg/s: 4 deg a step)``
@@ -33,4 +34,6 @@ def _process_docstring(app, what, name, obj, options, lines):
 def setup(app):
     # before napoleon (priority 500), so that it sees the changed lines
     app.connect("autodoc-process-docstring", _process_docstring, priority=400)
+    # the book's directives that read _toc.yml and results/ (hevbook_pages.py, beside this one)
+    app.setup_extension("hevbook_pages")
     return {"parallel_read_safe": True, "parallel_write_safe": True}

@@ -1,0 +1,289 @@
+"""What the summaries of the grids say, in sentences: the verdicts of the paper's Table 2 and
+Table 3 and of the closed loop, written from the figures, for the book's pages.
+
+The book's intro and chapters 6 and 7 tell their results from these functions, so the prose
+around the numbers is the prose of whatever results are committed: a changed result changes the
+sentence, and no page repeats a number by hand. Every sentence is decided the way the tables
+decide a verdict (:mod:`hevbook.experiments.tables`): by intervals that do not overlap.
+
+The inputs are the summaries of :func:`~hevbook.experiments.tables.perception_table`,
+:func:`~hevbook.experiments.tables.marl_table` and
+:func:`~hevbook.experiments.tables.loop_table`, either computed from results or read back from
+the ``table2.json``, ``table3.json`` and ``loop.json`` they were written to
+(:func:`read_summaries`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+from .grid import FRAMES
+
+#: how an env is named in prose.
+ENV_TITLES = {"push_block": "Push Block", "dungeon_escape": "Dungeon Escape",
+              "planar_construction": "Planar Construction"}
+#: how a frame is named in prose.
+FRAME_TITLES = {"world": "world-centric", "ego": "ego-centric", "ego_forward": "ego-forward"}
+#: the summary files of a results directory: kind -> file name.
+SUMMARY_FILES = {"perception": "table2.json", "marl": "table3.json", "loop": "loop.json"}
+
+
+def read_summaries(results_dir: str) -> dict[str, dict]:
+    """The summaries written by ``hevbook experiment KIND --summary`` into ``results_dir``.
+
+    Args:
+        results_dir: a results directory, e.g. ``results/experiments/book``.
+
+    Returns:
+        ``{"perception": table2, "marl": table3, "loop": loop}``.
+
+    Raises:
+        FileNotFoundError: when a summary file is missing, naming it.
+    """
+    out = {}
+    for kind, name in SUMMARY_FILES.items():
+        path = os.path.join(results_dir, name)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"no {kind} summary {path!r}; write it with "
+                                    f"`hevbook experiment {kind} --summary`")
+        with open(path) as f:
+            out[kind] = json.load(f)
+    return out
+
+
+def _and(items: list[str]) -> str:
+    items = list(items)
+    if len(items) <= 1:
+        return "".join(items)
+    return ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def _better(a: dict, b: dict, higher_is_better: bool) -> bool:
+    """Whether interval ``a`` is better than ``b``, whole."""
+    return a["low"] > b["high"] if higher_is_better else a["high"] < b["low"]
+
+
+def interval_text(iv: dict, scale: float = 1.0, digits: int = 1, unit: str = "") -> str:
+    """An interval as prose: ``"54.2 % [53.4, 54.7]"``.
+
+    Args:
+        iv: ``{"iqm", "low", "high"}``.
+        scale: multiplies every figure (100 for a share shown in %).
+        digits: decimals.
+        unit: written after the IQM, e.g. ``" %"``.
+    """
+    return (f"{scale * iv['iqm']:.{digits}f}{unit} [{scale * iv['low']:.{digits}f}, "
+            f"{scale * iv['high']:.{digits}f}]")
+
+
+def dataset_title(name: str, row: dict) -> str:
+    """A Table 2 row (a dataset) or a Table 3 row named in prose, e.g. "Push Block (arena
+    fixed)".
+
+    Args:
+        name: the row's key, e.g. ``"push_block-fixed"``.
+        row: the row (its ``env``, and ``options`` or ``arena``).
+    """
+    title = ENV_TITLES.get(row["env"], row["env"])
+    if row["env"] != "push_block":
+        return title
+    fixed = (row.get("arena") == "fixed" or name.endswith("-fixed")
+             or row.get("options", {}).get("rotate_arena") is False)
+    return f"{title} (arena {'fixed' if fixed else 'rotated'})"
+
+
+def no_team_learned(row: dict) -> bool:
+    """Whether no team of a Table 3 row finished a single evaluation episode, in any frame.
+
+    Such a row compares timeouts: every length is the step limit, and "inconclusive" would
+    suggest that more seeds could settle what is a budget too small to learn the task.
+
+    Args:
+        row: a row of :func:`~hevbook.experiments.tables.marl_table`.
+    """
+    cells = row["cells"].values()
+    return bool(cells) and all(c["success"]["high"] == 0 for c in cells)
+
+
+def _against(world: str, others: list[tuple[str, str]]) -> str:
+    return f"{world} world-centric against " + _and([f"{v} {FRAME_TITLES[f]}" for f, v in others])
+
+
+def perception_findings(table: dict) -> dict:
+    """Table 2 in sentences: the paper's claim, and what the finished runs say of it.
+
+    Args:
+        table: from :func:`~hevbook.experiments.tables.perception_table` (or ``table2.json``).
+
+    Returns:
+        ``{"verdict", "paper", "found": [sentence, ...], "headline"}``: ``found`` has one
+        sentence per kind of outcome (world-centric best, an ego frame best, overlapping), then
+        one on the classes that move.
+    """
+    groups: dict[str, list[str]] = {"reproduced": [], "not reproduced": [], "inconclusive": []}
+    for name, row in table["rows"].items():
+        cells = {f: c["model"]["iou@0.4"] for f, c in row["cells"].items()}
+        if "world" not in cells:
+            continue
+        others = [(f, f"{100 * cells[f]['iqm']:.1f} %") for f in FRAMES if f in cells and
+                  f != "world"]
+        groups[row["verdict"]].append(f"{dataset_title(name, row)}: "
+                                      + _against(f"{100 * cells['world']['iqm']:.1f} %", others))
+    found = []
+    if groups["reproduced"]:
+        found.append("The world-centric model scores best, whole intervals apart, on "
+                     + "; ".join(groups["reproduced"]) + ".")
+    if groups["not reproduced"]:
+        found.append("An ego frame scores better, whole intervals apart, on "
+                     + "; ".join(groups["not reproduced"]) + ".")
+    if groups["inconclusive"]:
+        found.append("The intervals overlap on " + "; ".join(groups["inconclusive"]) + ".")
+    moving = [m["world_beats_ego"] for r in table["rows"].values() for m in r["moving"].values()]
+    wins = sum(v == "reproduced" for v in moving)
+    losses = sum(v == "not reproduced" for v in moving)
+    if moving:
+        found.append(f"On the classes that move (agents, blocks, pucks, the dragon, the key) the "
+                     f"world-centric model beats both ego frames in {wins} of {len(moving)} "
+                     f"comparisons and loses to one in {losses}.")
+    n_best = len(groups["reproduced"])
+    return {"verdict": table["claim"],
+            "paper": "HEV-CVT predicts the map best in the world-centric frame, in all three "
+                     "environments (one model per cell)",
+            "found": found,
+            "headline": f"{table['claim']}: the world-centric model is best in {n_best} of "
+                        f"{len(table['rows'])} datasets"}
+
+
+def marl_findings(table: dict) -> dict:
+    """Table 3 in sentences: the paper's claim, and what the finished runs say of it.
+
+    A row where no team finished an episode is told as such (:func:`no_team_learned`), not as
+    an inconclusive comparison; a row trained only in the world frame (Push Block with the arena
+    fixed) is compared with the world-frame teams of the rotated arena.
+
+    Args:
+        table: from :func:`~hevbook.experiments.tables.marl_table` (or ``table3.json``).
+
+    Returns:
+        ``{"verdict", "paper", "found": [sentence, ...], "headline", "unlearned": [row name],
+        "arena": {"fixed", "rotated"} or None}``.
+    """
+    found, unlearned, better_rows = [], [], []
+    for name, row in table["rows"].items():
+        if row["verdict"] is None:
+            continue
+        where = f", arena {row['arena']}" if row["env"] == "push_block" else ""
+        title = f"{ENV_TITLES.get(row['env'], row['env'])} (preset `{row['preset']}`{where})"
+        lengths = {f: c["length"] for f, c in row["cells"].items()}
+        if no_team_learned(row):
+            unlearned.append(name)
+            found.append(f"On {title}, no team learned the task at this budget "
+                         f"({row['steps']:,} agent steps): no frame's team finished an "
+                         f"evaluation episode, every episode ran to the {row['limit']}-decision "
+                         "limit, so the frames cannot be compared.")
+            continue
+        if "world" not in lengths:
+            continue
+        others = [(f, f"{lengths[f]['iqm']:.1f}") for f in FRAMES if f in lengths and f != "world"]
+        text = _against(f"{lengths['world']['iqm']:.1f}", others)
+        faster = [FRAME_TITLES[f] for f in FRAMES if f in lengths and f != "world"
+                  and _better(lengths[f], lengths["world"], higher_is_better=False)]
+        if row["verdict"] == "reproduced":
+            found.append(f"On {title}, world-centric teams finish sooner, whole intervals apart "
+                         f"({text} decisions).")
+            better_rows.append(name)
+        elif faster:
+            found.append(f"On {title}, {_and(faster)} teams finish sooner than world-centric ones, "
+                         f"whole intervals apart ({text} decisions an episode).")
+        else:
+            found.append(f"On {title}, the intervals overlap ({text} decisions).")
+    arena = None
+    fixed, rotated = table["rows"].get("push_block-fixed"), table["rows"].get("push_block")
+    if fixed and rotated and "world" in fixed["cells"] and "world" in rotated["cells"]:
+        a, b = fixed["cells"]["world"]["length"], rotated["cells"]["world"]["length"]
+        arena = {"fixed": a, "rotated": b}
+        found.append(f"World-frame Push Block teams take {interval_text(a)} decisions with the "
+                     f"arena fixed (the paper's setting) and {interval_text(b)} with it rotated "
+                     "at each reset.")
+    compared = [n for n, r in table["rows"].items() if r["verdict"] is not None
+                and n not in unlearned]
+    headline = (f"{table['claim']}: world-centric teams finish sooner in {len(better_rows)} of "
+                f"the {len(compared)} environments where teams learned")
+    if unlearned:
+        names = _and([ENV_TITLES.get(table["rows"][n]["env"], n) for n in unlearned])
+        headline += f"; in {names} no team learned the task"
+    return {"verdict": table["claim"],
+            "paper": "MA-POCA teams that observe world-centric grids finish sooner than "
+                     "ego-centric ones, in all three environments (one team per cell, "
+                     "timeouts left out)",
+            "found": found, "unlearned": unlearned, "arena": arena,
+            "headline": headline}
+
+
+def _sign(iv: dict | None) -> int | None:
+    if iv is None:
+        return None
+    return 1 if iv["low"] > 0 else -1 if iv["high"] < 0 else 0
+
+
+def loop_findings(table: dict) -> dict:
+    """The closed loop in sentences: what acting on the predicted map costs each env's teams.
+
+    Args:
+        table: from :func:`~hevbook.experiments.tables.loop_table` (or ``loop.json``).
+
+    Returns:
+        ``{"found": [sentence, ...], "headline"}``, one sentence per env.
+    """
+    found, costly = [], []
+    for name, row in table["rows"].items():
+        title = f"{ENV_TITLES.get(row['env'], row['env'])} (preset `{row['preset']}`)"
+        v = row["variants"]
+        if not {"ground_truth", "predicted"} <= set(v):
+            continue
+        text = (f"On {title}, the teams' success is {v['ground_truth']['success']['iqm']:.2f} on "
+                f"the true grid and {v['predicted']['success']['iqm']:.2f} on the predicted map")
+        cost, versus = _sign(row.get("length_cost")), _sign(row.get("predicted_vs_blind"))
+        if cost == 1:
+            costly.append(ENV_TITLES.get(row["env"], row["env"]))
+            text += (f", which costs {interval_text(row['length_cost'])} decisions an episode")
+        elif cost == 0:
+            text += ", a difference of episode length the interval cannot tell from 0"
+        if versus == -1:
+            text += "; it is worth more than no map at all (blind teams are slower still)"
+        elif versus == 1:
+            text += "; it is worse than no map at all: blind, the same teams finish sooner"
+        elif versus == 0:
+            text += "; it cannot be told from no map at all"
+        iou = row["map_iou"].get("iou@0.4")
+        if iou is not None:
+            text += f". The maps they acted on scored {100 * iou['iqm']:.1f} % IoU"
+        found.append(text + ".")
+    return {"found": found,
+            "headline": ("acting on the predicted map costs decisions in "
+                         + _and(costly) if costly else
+                         "no env's teams are measurably slower on the predicted map")}
+
+
+def findings_markdown(summaries: dict[str, dict]) -> str:
+    """The book's verdicts as Markdown paragraphs, one per experiment (the intro's verdict
+    paragraph).
+
+    Args:
+        summaries: from :func:`read_summaries`.
+
+    Returns:
+        Markdown: a paragraph each for Table 2, Table 3 and the closed loop.
+    """
+    perception = perception_findings(summaries["perception"])
+    marl = marl_findings(summaries["marl"])
+    loop = loop_findings(summaries["loop"])
+    return "\n\n".join([
+        f"**Table 2, perception: {perception['verdict']}.** The paper: {perception['paper']}. "
+        "Here, over several seeds. " + " ".join(perception["found"]),
+        f"**Table 3, multi-agent training: {marl['verdict']}.** The paper: {marl['paper']}. "
+        "Here, over several seeds and on smaller presets of the tasks. "
+        + " ".join(marl["found"]),
+        "**The closed loop, which the paper did not measure.** " + " ".join(loop["found"]),
+    ]) + "\n"
