@@ -5,11 +5,11 @@ section of the book, the README, a results table. Such a citation is only useful
 document ships with the project. These tests walk the tracked text files (``git ls-files``) and
 fail on a citation of a document that no tracked file is, naming the file and the line:
 
-* a document's file name (``NAME.md``, ``.rst``, ``.tex``, ``.pdf``, ``.ipynb``) that
+* a document's file name (``<name>.md``, ``.rst``, ``.tex``, ``.pdf``, ``.ipynb``) that
   is neither the path nor the file name of a tracked file (from the directory of the citing
   file, from the root, or anywhere: ``table2.md`` matches ``results/.../table2.md``);
-* a section of a named document, "NAME section 3", "NAME.md, section 3" or "section 3 of
-  NAME.md", where NAME is an all-capitals name of four or more letters, such as a
+* a section of a named document, "<NAME> section 3", "<NAME>.md, section 3" or "section 3
+  of <NAME>.md", where <NAME> is an all-capitals name of four or more letters, such as a
   specification's, with no tracked file of that name. (Plain-text names, ``.txt``, are left out:
   the project's commands and tests write such files, which are no citations.)
 
@@ -33,9 +33,9 @@ TEXT_SUFFIXES = {".py", ".md", ".ipynb", ".yml", ".yaml", ".toml", ".txt", ".cfg
                  ".bib", ".sh", ".rst", ".gitignore", ""}
 #: a document's file name, as prose cites one
 _DOCUMENT = re.compile(r"(?<![\w/.-])((?:[\w.-]+/)*[\w-][\w.-]*\.(?:md|rst|tex|pdf|ipynb))\b")
-#: "NAME section 3", "NAME.md, section 3", "NAME sections 3 and 4"
+#: "<NAME> section 3", "<NAME>.md, section 3", "<NAME> sections 3 and 4"
 _NAME_SECTION = re.compile(r"\b([A-Z][A-Z0-9_]{3,})(\.[a-z]{2,5})?,?\s+(?:sections?|§)\s*\d")
-#: "section 3 of NAME" or "section 3 of NAME.md"
+#: "section 3 of <NAME>" or "section 3 of <NAME>.md"
 _SECTION_OF = re.compile(r"\bsections?\s+\d+(?:\.\d+)*\s+of\s+(?:the\s+)?([A-Z][A-Z0-9_]{3,})"
                          r"(\.[a-z]{2,5})?\b")
 
@@ -116,7 +116,7 @@ GONE = "SPEC" + "SHEET"
     (f"the rule of {GONE} section 10 and more", GONE),
     (f"as section 4 of {GONE}.md says", f"{GONE}.md"),
     (f"# {GONE}.md, sections 6 and 7", f"{GONE}.md"),
-    ("the notes in docs/" + "gone.rst", "docs/" + "gone.rst"),
+    ("the notes in docs/gone" + ".rst", "docs/gone" + ".rst"),
 ])
 def test_a_missing_document_is_reported_with_its_file_and_line(line, cited):
     texts = {"pkg/mod.py": "first line\n" + line + "\n", "README.md": "see README.md\n"}
