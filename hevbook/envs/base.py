@@ -443,18 +443,16 @@ class ArenaEnv(ParallelEnv):
             control.velocity = (speed * math.cos(heading), speed * math.sin(heading))
             return
         a = int(action)
-        body.angular_velocity = 0.0
+        body.angular_velocity = (TURN_RATE if a == 3 else -TURN_RATE) if a in (3, 4) else 0.0
+        if a == 0 or a in (3, 4):
+            control.velocity = (0.0, 0.0)
+            return
         h = body.angle
         fx, fy = math.cos(h), math.sin(h)
-        if a == 0:
-            v = (0.0, 0.0)
-        elif a == 1:
+        if a == 1:
             v = (speed * fx, speed * fy)
         elif a == 2:
             v = (-speed * fx, -speed * fy)
-        elif a in (3, 4):
-            body.angular_velocity = TURN_RATE if a == 3 else -TURN_RATE
-            v = (0.0, 0.0)
         else:  # strafe: left is (-fy, fx)
             s = STRAFE_FACTOR * speed * (1.0 if a == 5 else -1.0)
             v = (-s * fy, s * fx)

@@ -398,6 +398,7 @@ class PlanarConstructionEnv(ArenaEnv):
         self.n_pucks = int(rng.integers(o["min_pucks"], o["max_pucks"] + 1))
         self.n_targets = int(math.floor(TARGETS_PER_PUCK * self.n_pucks + 0.5))
         self.targets, pucks, agents = self._sample_layout(rng)
+        self._target_xy = (self.targets[:, 0].copy(), self.targets[:, 1].copy())
         self._pucks = [
             world.add_sliding_body("disc", PUCK_RADIUS, PUCK_MASS, p, 0.0,
                                    friction_force=PUCK_FRICTION_FORCE,
@@ -573,8 +574,10 @@ class PlanarConstructionEnv(ArenaEnv):
 
     def _target_distances(self, pucks) -> np.ndarray:
         """Each puck's distance to its nearest target point, ``(n_pucks,)``."""
-        d2 = ((pucks[:, None, :] - self.targets[None]) ** 2).sum(-1)
-        return np.sqrt(d2.min(axis=1))
+        tx, ty = self._target_xy
+        dx = pucks[:, 0:1] - tx
+        dy = pucks[:, 1:2] - ty
+        return np.sqrt((dx * dx + dy * dy).min(axis=1))
 
     def _potential_of(self, distance) -> float:
         """:meth:`shaping_potential` from the pucks' target distances (``None``: all placed)."""

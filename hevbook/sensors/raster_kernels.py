@@ -21,11 +21,16 @@ Footprints come packed, one row each, float64:
 otherwise); :meth:`hevbook.sensors.grid.Footprints.packed` makes them. The environments write
 their moving footprints straight into such arrays.
 
-Compiled functions are cached on disk (``cache=True``): the first process compiles them (a few
-seconds), later ones load them. The cache goes beside this file (``__pycache__``, which git
-ignores) when that folder is writable, else to numba's user-wide cache folder, or to
-``NUMBA_CACHE_DIR`` when it is set; where no folder is writable at all, the kernels are compiled
-in every process instead.
+The one operation that may differ is the cosine and sine: the kernels call the C library's,
+numpy may use its own vectorised routines on some CPUs. On the machines tested (x86-64 with AVX2,
+numpy 2.4.6) they agree bit for bit; where they differ in the last bit, a cell could change only
+if an interval's end fell within about 1e-15 of a cell edge.
+
+Compiled functions are cached on disk (``cache=True``): the first process compiles them (seconds;
+see :func:`warm_up`), later ones load them. With ``NUMBA_CACHE_DIR`` set the cache goes there;
+otherwise beside this file (``__pycache__``, which git ignores) when that folder is writable,
+else to numba's user-wide cache folder (``~/.cache/numba``). Where no folder is writable at all,
+the kernels are compiled in every process instead.
 """
 
 from __future__ import annotations
@@ -36,10 +41,11 @@ import time
 import numpy as np
 from numba import njit
 
-#: ``config`` layout: frame code, rows, columns, channels, agent kind (-1: agents not drawn),
-#: channels self / allies / agent (-1: absent), then one channel per kind (-1: not drawn).
+#: the frames as ``observe_grids`` reads them, the first entry of its ``config``
 FRAME_CODES = {"world": 0, "ego": 1, "ego_forward": 2}
+#: values in a packed box row: ``x, y, angle, half_w, half_h, kind, agent``
 BOX_COLUMNS = 7
+#: values in a packed disc row: ``x, y, radius, kind, agent``
 DISC_COLUMNS = 5
 
 
@@ -94,7 +100,7 @@ def _box_spans(u, v, cos_a, sin_a, h1, h2, H, W, c_lo, c_hi):
 
 @_compiled
 def _disc_spans(u, v, radius, H, W, c_lo, c_hi):
-    """As :func:`_box_spans` for a disc (``hevbook.sensors.grid._disc_columns``)."""
+    """As ``_box_spans`` for a disc (``hevbook.sensors.grid._disc_columns``)."""
     reach = radius + 0.5
     if not (v - reach < H + 1.0 and v + reach > -1.0):
         return 0, -1
@@ -130,7 +136,7 @@ def _put(grid, r0, r1, c_lo, c_hi, value):
 
 
 @_compiled
-def _spans(fp, is_box, ox, oy, th, up_x, up_y, inv_cell, H, W, c_lo, c_hi):
+def _spans(fp, is_box, ox, oy, th, up_x, up_y, cell_size, H, W, c_lo, c_hi):
     """The covered spans of footprint row ``fp`` in the grid at ``(ox, oy, th)``."""
     dx = fp[0] - ox
     dy = fp[1] - oy
@@ -138,9 +144,9 @@ def _spans(fp, is_box, ox, oy, th, up_x, up_y, inv_cell, H, W, c_lo, c_hi):
     v = H / 2 - (dx * up_x + dy * up_y)
     if is_box:
         a = th - (fp[2] + np.pi / 2)
-        return _box_spans(u, v, math.cos(a), math.sin(a), fp[3] / inv_cell, fp[4] / inv_cell,
+        return _box_spans(u, v, math.cos(a), math.sin(a), fp[3] / cell_size, fp[4] / cell_size,
                           H, W, c_lo, c_hi)
-    return _disc_spans(u, v, fp[2] / inv_cell, H, W, c_lo, c_hi)
+    return _disc_spans(u, v, fp[2] / cell_size, H, W, c_lo, c_hi)
 
 
 @_compiled
@@ -198,7 +204,9 @@ def observe_grids(agent_poses, observers, base, static_boxes, static_discs, boxe
             footprints drawn once), or a ``(0, H, W)`` array for none.
         static_boxes, static_discs, boxes, discs: packed footprints (module docstring); the
             static ones are drawn like the others (pass empty ones when ``base`` holds them).
-        config: int64 sensor layout (see :data:`FRAME_CODES` and the module's source).
+        config: int64 sensor layout: frame code (``FRAME_CODES``), rows, columns, channels,
+            the agent kind (-1: agents not drawn), the channels ``self``, ``allies`` and
+            ``agent`` (-1: absent), then each kind's channel (-1: not drawn).
         kind_value: float32 value of each kind in its channel.
         geometry: float64 ``(cell_size, forward_offset, center_x, center_y)``.
 
