@@ -156,7 +156,8 @@ def _headers(work, run):
     if not os.path.isfile(path):
         return []
     with open(path) as f:
-        return [json.loads(line[len("# ray "):]) for line in f if line.startswith("# ray ")]
+        return [json.loads(line[len("# ray "):]) for line in f
+                if line.startswith("# ray ") and line.endswith("\n")]  # whole lines only
 
 
 def test_two_ci_runs_go_through_the_cluster_one_killed_and_resumed_from_its_checkpoint(
@@ -192,10 +193,13 @@ def test_two_ci_runs_go_through_the_cluster_one_killed_and_resumed_from_its_chec
         with open(team_log) as f:
             trained = f.read()
         os.kill(first[0]["pid"], signal.SIGKILL)  # the worker process running the task
-    finally:
         fcntl.flock(lock, fcntl.LOCK_UN)
+        out, _ = driver.communicate(timeout=600)
+    finally:
         lock.close()
-    out, _ = driver.communicate(timeout=600)
+        if driver.poll() is None:  # the test failed while it waited: end its driver too
+            driver.kill()
+            driver.wait()
     seconds = time.perf_counter() - t0
     print(f"two ci loop runs through the cluster (one killed and resumed): {seconds:.1f} s")
     assert driver.returncode == 0, out

@@ -195,8 +195,10 @@ def work_progress(run, work_dir: str) -> dict:
                 os.path.join(out, LOG)):
             with open(os.path.join(out, LOG)) as f:
                 rows = [line.split(",") for line in f.read().splitlines() if line]
-            if len(rows) > 1:
-                steps = int(rows[-1][rows[0].index("agent_steps")])
+            try:
+                steps = int(float(rows[-1][rows[0].index("agent_steps")])) if len(rows) > 1 else 0
+            except (ValueError, IndexError):  # a log this reader does not know: say nothing
+                steps = 0
         return {"agent_steps": steps}
     manifest = os.path.join(dataset_dir(work_dir, run.dataset), MANIFEST_NAME)
     complete = False
