@@ -317,8 +317,9 @@ class ResidualSelfAttention(nn.Module):
 
         The arithmetic of ``nn.MultiheadAttention`` with a key padding mask, written with
         broadcast products: the sets hold 2 to 6 agents, and for sets that small the products
-        run faster on CPU than torch's fused attention kernel (forward and backward, one
-        thread, a 1,024-set batch of 2 entities: 42 ms against 59 ms).
+        cost less CPU time than torch's fused attention kernel (forward and backward on one
+        thread: 42 against 55 ms for 1,536 sets of 2, 44 against 50 ms for 1,024 sets of 3,
+        the same for sets of 6).
 
         Args:
             entities: ``(batch, n, dim)``.
@@ -783,6 +784,23 @@ class Experience:
     finished: list
 
 
+def channels_last_view(grids: np.ndarray) -> np.ndarray:
+    """An array of ``(..., H, W, C)`` grids seen as ``(..., C, H, W)``, without a copy.
+
+    The rollout's observations are stored this way: channels last is the layout the
+    convolutions run fastest on (:class:`~hevbook.marl.networks.GridEncoder`), so the update
+    and the critic read them without converting, and the collector pays the strided writes
+    one step at a time.
+
+    Args:
+        grids: ``(..., H, W, C)``.
+
+    Returns:
+        The ``(..., C, H, W)`` view.
+    """
+    return np.moveaxis(grids, -1, -3)
+
+
 def play(actor: Actor, teams: VectorTeams, horizon: int, generator: torch.Generator,
          obs: np.ndarray | None = None) -> Experience:
     """Play ``horizon`` steps of every copy, one batched forward pass of the actor per step.
@@ -793,7 +811,8 @@ def play(actor: Actor, teams: VectorTeams, horizon: int, generator: torch.Genera
         horizon: steps per copy.
         generator: the sampling stream.
         obs: a ``(horizon, n, A, C, H, W)`` float32 array to write the observations into (a
-            shared buffer); a new one when ``None``.
+            shared buffer); when ``None``, a new one laid out channels last
+            (:func:`channels_last_view`).
 
     Returns:
         An :class:`Experience`.
@@ -801,7 +820,8 @@ def play(actor: Actor, teams: VectorTeams, horizon: int, generator: torch.Genera
     n, a = teams.n, teams.n_agents
     branches = len(actor.branches)
     if obs is None:
-        obs = np.zeros((horizon, n, a, *teams.obs_shape), np.float32)
+        c, h, w = teams.obs_shape
+        obs = channels_last_view(np.zeros((horizon, n, a, h, w, c), np.float32))
     alive = np.zeros((horizon, n, a), bool)
     actions = np.zeros((horizon, n, a, branches), np.int64)
     logp = np.zeros((horizon, n, a), np.float32)
@@ -923,7 +943,8 @@ def _collector_main(config: POCAConfig, buffers: list, pipe) -> None:
             continue
         _, index, state = message  # "play"
         actor.load_state_dict(state)
-        exp = play(actor, teams, config.horizon, generator, obs=buffers[index].numpy())
+        exp = play(actor, teams, config.horizon, generator,
+                   obs=channels_last_view(buffers[index].numpy()))
         exp.obs = None  # it is in the shared buffer
         pipe.send(exp)
 
@@ -946,7 +967,8 @@ class AsyncCollector:
         import torch.multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        shape = (config.horizon, config.n_envs, n_agents, *obs_shape)
+        c, h, w = obs_shape  # the buffers hold the grids channels last (channels_last_view)
+        shape = (config.horizon, config.n_envs, n_agents, h, w, c)
         self.buffers = [torch.zeros(shape).share_memory_() for _ in range(2)]
         self.pipe, child = ctx.Pipe()
         self.process = ctx.Process(target=_collector_main,
@@ -986,7 +1008,7 @@ class AsyncCollector:
             valid until the rollout after the next is requested.
         """
         exp = self.pipe.recv()
-        exp.obs = self.buffers[self.pending.pop(0)].numpy()
+        exp.obs = channels_last_view(self.buffers[self.pending.pop(0)].numpy())
         return exp
 
     def close(self) -> None:
@@ -1028,9 +1050,9 @@ def poca_update(actor: Actor, critic: POCACritic, optimizer: torch.optim.Optimiz
     # the minibatches are drawn from the env steps where some agent acted
     rows = torch.from_numpy(np.flatnonzero(rollout.alive.reshape(T * n, a).any(1)))
     flat = lambda x: torch.from_numpy(x.reshape(T * n, *x.shape[2:]))  # noqa: E731
-    # observations channels-last once per update, in one copy: every minibatch's gather is then
-    # whole rows of one contiguous array, and its (b, a, C, H, W) a permuted view that the
-    # convolutions read without a copy
+    # the observations as rows of one contiguous channels-last array (no copy when the rollout
+    # was played into a channels_last_view): every minibatch's gather copies whole rows, and
+    # its (b, a, C, H, W) is a permuted view that the convolutions read without a copy
     obs = flat(rollout.obs).permute(0, 1, 3, 4, 2).contiguous()
     alive, actions = flat(rollout.alive), flat(rollout.actions)
     old_logp, old_values = flat(rollout.logp), flat(rollout.values)
