@@ -148,12 +148,14 @@ def marl_row_figure(table: dict, name: str, curves: dict[str, list[dict]]):
         raise KeyError(f"no row {name!r} in Table 3; rows: {sorted(table['rows'])}")
     row = table["rows"][name]
     groups = {FRAME_TITLES[f]: curves[f] for f in FRAMES if curves.get(f)}
-    fig, (left, right) = plt.subplots(1, 2, figsize=(PAGE_WIDTH_IN, 3.0),
+    fig, (left, right) = plt.subplots(1, 2, figsize=(PAGE_WIDTH_IN, 3.4),
                                       gridspec_kw={"width_ratios": [1.25, 1]})
     from matplotlib.ticker import EngFormatter
 
     plot_learning_curves(groups, key="success", ax=left, ylabel="success rate")
-    left.legend(loc="upper left", frameon=False)
+    handles, labels = left.get_legend_handles_labels()
+    left.get_legend().remove()  # one legend for both panels, below them
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), frameon=False)
     left.xaxis.set_major_formatter(EngFormatter(sep=""))  # 200k, not 200000
     left.set_ylim(-0.03, 1.1)
     left.set_title(f"{name} ({row['preset']}): training")
@@ -161,7 +163,7 @@ def marl_row_figure(table: dict, name: str, curves: dict[str, list[dict]]):
                     if f in row["cells"] and curves.get(f)}, ax=right,
                    xlabel=f"episode length (limit {row['limit']})")
     right.set_title("evaluation")
-    fig.tight_layout()
+    reserve_legend_space(fig)
     return fig
 
 

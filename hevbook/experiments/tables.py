@@ -426,11 +426,13 @@ def _fmt(iv: dict | None, scale: float = 1.0, digits: int = 1) -> str:
             f"{scale * iv['high']:.{digits}f}] (n={iv['n']})")
 
 
-def perception_markdown(table: dict) -> str:
+def perception_markdown(table: dict, per_class: bool = True) -> str:
     """Table 2 as Markdown: pooled IoU (%) per frame beside the paper, then per class.
 
     Args:
         table: from :func:`perception_table`.
+        per_class: whether to include the per-class table (a row per dataset, frame and class;
+            a page that draws the classes as figures leaves it out).
     """
     lines = ["| dataset | " + " | ".join(FRAMES) + " | paper (world / ego / ego_forward) "
              "| verdict |", "|---" * (len(FRAMES) + 3) + "|"]
@@ -439,10 +441,11 @@ def perception_markdown(table: dict) -> str:
                  for f in FRAMES]
         paper = " / ".join(f"{row['paper'][f]:.1f}" for f in FRAMES) if row["paper"] else "-"
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {paper} | {row['verdict']} |")
-    lines += ["", "Per class, IoU at 0.4 (%): HEV-CVT / map prior / empty", "",
-              "| dataset | frame | class | HEV-CVT | map prior | held-out colours (HEV-CVT / "
-              "prior) |", "|---" * 6 + "|"]
-    for name, row in table["rows"].items():
+    if per_class:
+        lines += ["", "Per class, IoU at 0.4 (%): HEV-CVT / map prior / empty", "",
+                  "| dataset | frame | class | HEV-CVT | map prior | held-out colours (HEV-CVT / "
+                  "prior) |", "|---" * 6 + "|"]
+    for name, row in (table["rows"] if per_class else {}).items():
         for frame, cell in row["cells"].items():
             for c in ["pooled"] + row["classes"]:
                 key = "iou@0.4" if c == "pooled" else f"iou@0.4/{c}"

@@ -305,8 +305,8 @@ def _directives():
             for problem in chapter_list_problems(chapters, described):
                 self.warn(problem)
             lines = []
-            for caption, numbered, part in parts:
-                if caption and len(parts) > 1:
+            for index, (caption, numbered, part) in enumerate(parts):
+                if caption and index > 0:  # the first part sits under the page's own heading
                     lines += [f"**{caption}**", ""]
                 for k, c in enumerate(part, 1):
                     mark = f"{k}." if numbered else "-"
@@ -396,10 +396,11 @@ def _write_build_timings(app, exception):
             seconds[docname] = round(float(data["runtime"]), 1)
     if not seconds:
         return
-    build = {"profile": os.environ.get("HEVBOOK_PROFILE", "book"),
-             "machine": machine_description(),
+    profile = os.environ.get("HEVBOOK_PROFILE", "book")
+    prefix = "" if profile == "book" else f"HEVBOOK_PROFILE={profile} "
+    build = {"profile": profile, "machine": machine_description(),
              "conditions": "not recorded",
-             "command": "jupyter-book build --all -W -n --keep-going .",
+             "command": f"{prefix}jupyter-book build --all -W -n --keep-going .",
              "measured": datetime.date.today().isoformat(), "seconds": seconds}
     path = Path(app.outdir) / "hevbook_timings.json"
     tmp = path.with_suffix(".json.tmp")

@@ -1,0 +1,134 @@
+"""hevbook.experiments.findings: the verdicts in sentences, decided by intervals; and the
+figures' legend of class colours (hevbook.render.figures)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from hevbook.experiments import findings
+
+
+def iv(iqm, low, high, n=5):
+    return {"iqm": iqm, "low": low, "high": high, "n": n, "runs": [iqm] * n}
+
+
+def marl_cell(length, success=(0.5, 0.4, 0.6)):
+    return {"seeds": [0, 1, 2, 3, 4], "length": iv(*length), "success": iv(*success),
+            "delivered": iv(*success)}
+
+
+def marl_table(rows, claim="not reproduced"):
+    return {"rows": rows, "claim": claim, "runs": 10}
+
+
+def test_ego_faster_whole_is_told_with_the_faster_frame():
+    row = {"env": "push_block", "preset": "tiny", "arena": "rotated", "limit": 50,
+           "steps": 1000, "verdict": "not reproduced",
+           "cells": {"world": marl_cell((32.0, 28.0, 35.0)), "ego": marl_cell((14.5, 13.0, 15.0)),
+                     "ego_forward": marl_cell((27.0, 14.0, 42.0))}}
+    told = findings.marl_findings(marl_table({"push_block": row}))
+    text = " ".join(told["found"])
+    # only the frame whose interval is wholly shorter is named as faster
+    assert "ego-centric teams finish sooner" in text and "ego-forward teams" not in text
+    assert "32.0 world-centric against 14.5 ego-centric and 27.0 ego-forward" in text
+    assert told["unlearned"] == [] and told["arena"] is None
+
+
+def test_a_row_where_every_team_timed_out_is_no_comparison():
+    timeout = (300.0, 300.0, 300.0)
+    row = {"env": "planar_construction", "preset": "book", "arena": "none", "limit": 300,
+           "steps": 500_000, "verdict": "inconclusive",
+           "cells": {f: marl_cell(timeout, (0.0, 0.0, 0.0)) for f in ("world", "ego")}}
+    assert findings.no_team_learned(row)
+    told = findings.marl_findings(marl_table({"planar_construction": row}))
+    assert "no team learned the task at this budget" in told["found"][0]
+    assert "inconclusive" not in " ".join(told["found"])
+    assert told["unlearned"] == ["planar_construction"]
+    assert "in Planar Construction no team learned the task" in told["headline"]
+    # one team that finished a single episode has learned something
+    row["cells"]["ego"]["success"] = iv(0.0, 0.0, 0.01)
+    assert not findings.no_team_learned(row)
+
+
+def test_fixed_and_rotated_arena_rows_are_put_side_by_side():
+    fixed = {"env": "push_block", "preset": "tiny", "arena": "fixed", "limit": 50, "steps": 1,
+             "verdict": None, "cells": {"world": marl_cell((11.6, 10.2, 20.3))}}
+    rotated = {"env": "push_block", "preset": "tiny", "arena": "rotated", "limit": 50,
+               "steps": 1, "verdict": "not reproduced",
+               "cells": {"world": marl_cell((32.4, 28.0, 35.1)),
+                         "ego": marl_cell((14.5, 13.1, 15.3))}}
+    told = findings.marl_findings(marl_table({"push_block-fixed": fixed, "push_block": rotated}))
+    assert told["arena"]["fixed"]["iqm"] == 11.6
+    assert ("11.6 [10.2, 20.3] decisions with the arena fixed" in told["found"][-1]
+            and "32.4 [28.0, 35.1] with it rotated" in told["found"][-1])
+
+
+def test_perception_findings_group_the_datasets_by_verdict():
+    def cell(x):
+        return {"seeds": [0, 1, 2], "model": {"iou@0.4": iv(x, x - 0.01, x + 0.01, 3)}}
+
+    rows = {"push_block-fixed": {"env": "push_block", "options": {"rotate_arena": False},
+                                 "verdict": "reproduced", "moving": {},
+                                 "cells": {"world": cell(0.54), "ego": cell(0.47)}},
+            "dungeon_escape": {"env": "dungeon_escape", "options": {}, "verdict": "not reproduced",
+                               "moving": {"key": {"world_beats_ego": "not reproduced"}},
+                               "cells": {"world": cell(0.2), "ego": cell(0.34)}}}
+    told = findings.perception_findings({"rows": rows, "claim": "not reproduced"})
+    assert told["found"][0].startswith("The world-centric model scores best")
+    assert "Push Block (arena fixed): 54.0 % world-centric against 47.0 % ego-centric" in \
+        told["found"][0]
+    assert "Dungeon Escape: 20.0 %" in told["found"][1]
+    assert "in 0 of 1 comparisons and loses to one in 1" in told["found"][-1]
+    assert told["headline"].startswith("not reproduced: the world-centric model is best in 1 of 2")
+
+
+def test_loop_findings_read_the_signs_of_the_intervals():
+    row = {"env": "dungeon_escape", "preset": "book",
+           "variants": {"ground_truth": {"success": iv(0.45, 0.3, 0.6)},
+                        "predicted": {"success": iv(0.17, 0.1, 0.4)}},
+           "length_cost": iv(134.4, 49.8, 208.7), "predicted_vs_blind": iv(160.0, 90.0, 200.0),
+           "map_iou": {"iou@0.4": iv(0.022, 0.019, 0.027)}}
+    told = findings.loop_findings({"rows": {"dungeon_escape": row}})
+    text = told["found"][0]
+    assert "costs 134.4 [49.8, 208.7] decisions" in text and "worse than no map" in text
+    assert "2.2 % IoU" in text
+    row["length_cost"] = iv(1.0, -2.0, 4.0)
+    assert "cannot tell from 0" in findings.loop_findings({"rows": {"d": row}})["found"][0]
+
+
+def test_read_summaries_names_a_missing_file(tmp_path):
+    (tmp_path / "table2.json").write_text(json.dumps({"rows": {}}))
+    with pytest.raises(FileNotFoundError, match="table3.json"):
+        findings.read_summaries(str(tmp_path))
+
+
+def test_class_legend_has_one_patch_per_class_and_refuses_unknown_ones():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hevbook.render.figures import class_legend
+
+    fig, ax = plt.subplots()
+    legend = class_legend(fig, ["agent", "goal", "block", "goal"])
+    assert [t.get_text() for t in legend.get_texts()] == ["agent", "goal", "block"]
+    with pytest.raises(ValueError, match="'lava'"):
+        class_legend(ax, ["agent", "lava"])
+    plt.close(fig)
+
+
+def test_table2_for_the_page_can_leave_the_classes_to_the_figures():
+    from pathlib import Path
+
+    from hevbook.experiments import tables
+
+    root = Path(__file__).resolve().parents[1] / "results" / "experiments" / "book"
+    table = findings.read_summaries(str(root))["perception"]
+    full, page = tables.perception_markdown(table), tables.perception_markdown(table, False)
+    assert "Per class" in full and "Per class" not in page
+    assert page.count("\n|") < full.count("\n|")
+    for name, row in table["rows"].items():  # the verdicts stay
+        assert f"* {name}: pooled **{row['verdict']}**" in page
