@@ -193,6 +193,16 @@ def _draw_scene(out, p, parts, agents_pass, observers, config, kind_value, ox, o
 
 
 @_compiled
+def _copy_grid(src, dst):
+    """``dst[...] = src`` for two ``(C, H, W)`` grids (a loop compiles much faster than numba's
+    broadcasting assignment)."""
+    for c in range(src.shape[0]):
+        for r in range(src.shape[1]):
+            for k in range(src.shape[2]):
+                dst[c, r, k] = src[c, r, k]
+
+
+@_compiled
 def observe_grids(agent_poses, observers, base, static_boxes, static_discs, boxes, discs,
                   config, kind_value, geometry):
     """The grids of all observers of one scene.
@@ -225,11 +235,11 @@ def observe_grids(agent_poses, observers, base, static_boxes, static_discs, boxe
             return out
         ox, oy, th = geometry[2], geometry[3], np.pi / 2
         if base.shape[0] > 0:
-            out[0] = base
+            _copy_grid(base, out[0])
         _draw_scene(out, np.int64(0), parts, np.int64(0), observers, config, kind_value, ox, oy,
                     th, cell_size, c_lo, c_hi)
         for q in range(1, n_obs):
-            out[q] = out[0]
+            _copy_grid(out[0], out[q])
         if config[4] >= 0:
             _draw_scene(out, np.int64(0), parts, np.int64(1), observers, config, kind_value, ox,
                         oy, th, cell_size, c_lo, c_hi)
