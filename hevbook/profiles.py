@@ -68,10 +68,14 @@ PROFILES: dict[str, Profile] = {
     "ci": Profile("ci", episodes=2, soak_steps=300, animation_steps=40, animation_stride=4,
                   bench_steps=300, image_size=(120, 56), perception_episodes=4,
                   perception_episode_steps=80, perception_steps=20, marl_steps=8_192),
+    # book: chapters 4 and 5 train live only what shows learning (about two minutes of MA-POCA,
+    # 100 HEV-CVT steps), so that no cell takes over 150 s on two idle cores and a chapter at
+    # most 5 minutes (.ci/cell_times.py reports a build's cell times); the long runs ship as
+    # checkpoints in book/checkpoints.
     "book": Profile("book", episodes=10, soak_steps=2_000, animation_steps=160,
                     animation_stride=2, bench_steps=2_000, image_size=(120, 56),
-                    perception_episodes=20, perception_episode_steps=80, perception_steps=200,
-                    marl_steps=500_000),
+                    perception_episodes=12, perception_episode_steps=80, perception_steps=100,
+                    marl_steps=114_688),
     "paper": Profile("paper", episodes=100, soak_steps=20_000, animation_steps=400,
                      animation_stride=1, bench_steps=10_000, image_size=(480, 224),
                      perception_episodes=2_000, perception_episode_steps=80,
