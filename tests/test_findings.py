@@ -132,3 +132,17 @@ def test_table2_for_the_page_can_leave_the_classes_to_the_figures():
     assert page.count("\n|") < full.count("\n|")
     for name, row in table["rows"].items():  # the verdicts stay
         assert f"* {name}: pooled **{row['verdict']}**" in page
+
+
+def test_table3_for_the_page_says_no_team_learned_where_all_timed_out():
+    from pathlib import Path
+
+    from hevbook.experiments import tables
+
+    root = Path(__file__).resolve().parents[1] / "results" / "experiments" / "book"
+    table = findings.read_summaries(str(root))["marl"]
+    page = tables.marl_markdown(table)
+    for name, row in table["rows"].items():
+        if row["verdict"] is not None and findings.no_team_learned(row):
+            assert f"* {name}: **no team learned the task**" in page
+            assert f"* {name}: **inconclusive**" not in page

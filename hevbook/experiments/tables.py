@@ -489,8 +489,15 @@ def marl_markdown(table: dict) -> str:
                          f"{_fmt(cell['delivered'], 1, 2)} | {style} | "
                          f"{paper} | {'-' if p is None else f'{p:.2f}'} |")
     lines += ["", f"Claim (world-centric teams finish sooner): **{table['claim']}**.", ""]
-    lines += [f"* {name}: **{row['verdict']}** ({row['why']})"
-              for name, row in table["rows"].items() if row["verdict"] is not None]
+    for name, row in table["rows"].items():
+        if row["verdict"] is None:
+            continue
+        if row["cells"] and all(c["success"]["high"] == 0 for c in row["cells"].values()):
+            # every team timed out: no comparison, whatever the intervals of the timeouts say
+            lines.append(f"* {name}: **no team learned the task** at this budget (no frame's "
+                         "team finished an evaluation episode)")
+        else:
+            lines.append(f"* {name}: **{row['verdict']}** ({row['why']})")
     return "\n".join(lines) + "\n"
 
 
