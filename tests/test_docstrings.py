@@ -9,54 +9,41 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import inspect
+import pathlib
 import re
 
 import pytest
 
-#: the modules of the API reference; their public names are checked.
-MODULES = [
-    "hevbook",
-    "hevbook.envs",
-    "hevbook.envs.base",
-    "hevbook.envs.push_block",
-    "hevbook.envs.dungeon_escape",
-    "hevbook.envs.planar_construction",
-    "hevbook.envs.rollout",
-    "hevbook.envs.heuristics",
-    "hevbook.sensors",
-    "hevbook.sensors.grid",
-    "hevbook.render",
-    "hevbook.render.camera",
-    "hevbook.render.raster",
-    "hevbook.render.topdown",
-    "hevbook.render.grids",
-    "hevbook.data",
-    "hevbook.data.dataset",
-    "hevbook.data.format",
-    "hevbook.data.recorder",
-    "hevbook.profiles",
-    "hevbook.sim.world",
-    "hevbook.bench",
-    "hevbook.perception",
-    "hevbook.perception.model",
-    "hevbook.perception.losses",
-    "hevbook.perception.metrics",
-    "hevbook.perception.baselines",
-    "hevbook.perception.train",
-    "hevbook.perception.benchmark",
-    "hevbook.perception.closed_loop",
-    "hevbook.marl.stats",
-    "hevbook.marl.networks",
-    "hevbook.marl.ppo_sb3",
-    "hevbook.marl.poca",
-    "hevbook.marl.evaluate",
-    "hevbook.marl.benchmark",
-    "hevbook.marl.plots",
-    "hevbook.experiments",
-    "hevbook.experiments.grid",
-    "hevbook.experiments.runner",
-    "hevbook.experiments.tables",
-]
+import hevbook
+
+def _api_modules() -> list:
+    """Every module the API reference (book/api/*.md) documents with ``automodule``."""
+    names = []
+    for page in sorted(API_PAGES.glob("*.md")):
+        names += re.findall(r"^\.\. automodule:: (\S+)", page.read_text(), re.MULTILINE)
+    return list(dict.fromkeys(names))
+
+
+def _package_modules(packages: bool) -> list:
+    """The modules of the hevbook package by dotted name: the packages' ``__init__`` modules
+    (``packages=True``) or every other module."""
+    root = pathlib.Path(hevbook.__file__).parent
+    names = []
+    for path in sorted(root.rglob("*.py")):
+        parts = path.relative_to(root.parent).with_suffix("").parts
+        if (parts[-1] == "__init__") == packages:
+            names.append(".".join(parts[:-1] if packages else parts))
+    return names
+
+
+API_PAGES = pathlib.Path(__file__).resolve().parent.parent / "book" / "api"
+#: the modules whose public API must be documented: those the API reference shows, and the
+#: packages, whose names are re-exported from the modules that define them.
+MODULES = list(dict.fromkeys(_api_modules() + _package_modules(packages=True)))
+#: modules the API reference leaves out on purpose: the ``python -m hevbook`` entry point and
+#: the command line, whose one public function is checked through EXTRA and documented with
+#: ``autofunction``.
+NOT_IN_API = {"hevbook.__main__", "hevbook.cli"}
 #: single callables checked outside the modules above.
 EXTRA = [("hevbook.cli", "main")]
 
@@ -152,6 +139,12 @@ def _all_problems() -> list[str]:
         obj = getattr(importlib.import_module(modname), name)
         problems.extend(_problems(f"{modname}.{name}", obj))
     return problems
+
+
+def test_every_module_is_in_the_api_reference():
+    missing = [m for m in _package_modules(packages=False) if m not in MODULES and m not in NOT_IN_API]
+    assert not missing, ("modules that no page of book/api documents (add an automodule "
+                         "entry):\n  " + "\n  ".join(missing))
 
 
 def test_public_api_is_documented():

@@ -46,12 +46,28 @@ def example_indices(val_idx, n: int = EXAMPLE_SAMPLES) -> list[int]:
 
 
 def examples_path(results_dir: str, run) -> str:
-    """Where a perception run's examples go (beside its result)."""
+    """Where a perception run's examples go (beside its result).
+
+    Args:
+        results_dir: the profile's results directory.
+        run: a :class:`~hevbook.experiments.grid.PerceptionRun`.
+
+    Returns:
+        The ``.npz`` path.
+    """
     return os.path.join(results_dir, run.id + "-examples.npz")
 
 
 def images_path(results_dir: str, dataset_name: str) -> str:
-    """Where a dataset's example images go."""
+    """Where a dataset's example images go.
+
+    Args:
+        results_dir: the profile's results directory.
+        dataset_name: the dataset's name in the grid (``"push_block-fixed"``, for instance).
+
+    Returns:
+        The ``.npz`` path.
+    """
     return os.path.join(results_dir, "perception", dataset_name, "examples-images.npz")
 
 
