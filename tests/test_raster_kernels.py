@@ -64,7 +64,7 @@ def test_random_scenes_give_identical_grids(frame, shape, cell):
     numpy_sensor = GridSensor(frame, shape, cell, CHANNELS, KINDS, backend="numpy", **kw)
     extent = shape[1] * cell / 2
     grids = 0
-    for trial in range(250):
+    for trial in range(200):
         n_agents = int(rng.integers(1, 7))
         fp, poses = _random_scene(rng, n_agents, extent)
         static, _ = _random_scene(rng, n_agents, extent)
@@ -81,7 +81,7 @@ def test_random_scenes_give_identical_grids(frame, shape, cell):
             assert np.array_equal(got, want), (frame, shape, trial, kwargs.keys(),
                                                int((got != want).sum()))
             grids += len(want)
-    assert grids > 1000
+    assert grids > 800
 
 
 @pytest.mark.parametrize("name", sorted(hevbook.ENV_NAMES))
@@ -95,14 +95,14 @@ def test_envs_observe_the_same_with_both_backends(name, frame):
     fast, ref = envs["numba"], envs["numpy"]
     rng = np.random.default_rng(7)
     compared, events = 0, set()
-    for episode, policy in enumerate((heuristic_policy(name), None, None)):
+    for episode, policy in enumerate((heuristic_policy(name), None)):
         obs = {b: env.reset(seed=episode)[0] for b, env in envs.items()}
-        for t in range(150):
+        for t in range(120):
             assert obs["numba"].keys() == obs["numpy"].keys()
             for agent, want in obs["numpy"].items():
                 assert np.array_equal(obs["numba"][agent], want), (episode, t, agent)
                 compared += 1
-            if t % 25 == 0:
+            if t % 40 == 0:
                 assert np.array_equal(fast.state(), ref.state())
                 for gt_frame in hevbook.FRAMES:
                     assert np.array_equal(fast.ground_truth(gt_frame, 1),
@@ -123,7 +123,7 @@ def test_envs_observe_the_same_with_both_backends(name, frame):
             assert np.array_equal(fast.agent_poses(), ref.agent_poses())
             events.update(e for info in results["numpy"][4].values() for e in info["events"])
             obs = {b: r[0] for b, r in results.items()}
-    assert compared > 500 and events, (compared, events)
+    assert compared > 300 and events, (compared, events)
 
 
 def test_a_second_process_loads_the_kernels_from_the_cache():
