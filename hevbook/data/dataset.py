@@ -5,7 +5,9 @@ size; shards are opened lazily, and the first time a shard is opened its sha256 
 version, member shapes and dtypes and its episode list are checked against the manifest, so a
 damaged file fails with its name and what is wrong instead of training on garbage. A small LRU
 cache keeps the last opened shards' arrays in memory (a shard is decompressed whole), so read
-samples shard by shard: :class:`ShardGroupedSampler` shuffles that way.
+samples shard by shard: :class:`ShardGroupedSampler` shuffles that way. When the whole dataset
+fits in memory, open it with ``cache_shards=None`` (every shard kept) and shuffle across all of it
+with :class:`DatasetShuffleSampler`.
 """
 
 from __future__ import annotations
@@ -20,8 +22,7 @@ import torch
 from numpy.lib import format as npformat
 from torch.utils.data import Dataset, Sampler
 
-from .format import (SCHEMA_VERSION, TARGET_FRAMES, DatasetError, read_manifest,
-                     shard_members)
+from .format import TARGET_FRAMES, DatasetError, read_manifest, shard_members
 
 _INPUT_KEYS = ("images", "camera_valid", "intrinsics", "rotations", "episode", "step", "seed",
                "reference_agent")
@@ -39,12 +40,16 @@ class PerceptionDataset(Dataset):
     * ``target``: float32 ``(classes, h, w)``, the ground truth in the chosen frame,
     * ``episode``, ``step``, ``seed``, ``reference_agent`` (ints) and ``env`` (str),
     * ``agent_poses``: float32 ``(n_agents, 3)`` true poses, only with ``include_poses=True``
-      (for analysis; never a model input).
+      (for analysis; never a model input),
+    * ``visible``: bool ``(h, w)``, the cells of the target frame inside a live camera's frustum
+      (:mod:`hevbook.data.visibility`), only where the dataset was recorded with visibility
+      (:attr:`has_visibility`; a version 1 dataset never has it).
 
     Args:
         path: the dataset directory.
         target: the frame of ``item["target"]``: ``"world"``, ``"ego"`` or ``"ego_forward"``.
-        cache_shards: how many shards to keep decompressed in memory.
+        cache_shards: how many shards to keep decompressed in memory; ``None`` keeps every
+            shard (the whole dataset in memory, for :class:`DatasetShuffleSampler`).
         include_poses: also give each sample's true agent poses (analysis only).
 
     Raises:
@@ -53,6 +58,7 @@ class PerceptionDataset(Dataset):
 
     Attributes:
         manifest: the dataset's manifest.
+        has_visibility: whether items carry the ``visible`` mask.
         episode_of_sample: int64 ``(len,)``, the episode index of every sample.
         shard_of_sample: int64 ``(len,)``, the shard index of every sample.
     """
@@ -61,13 +67,17 @@ class PerceptionDataset(Dataset):
                  include_poses: bool = False):
         if target not in TARGET_FRAMES:
             raise ValueError(f"unknown target frame {target!r}; allowed: {list(TARGET_FRAMES)}")
-        if isinstance(cache_shards, bool) or not isinstance(cache_shards, int) or cache_shards < 1:
-            raise ValueError(f"cache_shards must be a positive integer, got {cache_shards!r}")
+        if cache_shards is not None and (isinstance(cache_shards, bool)
+                                         or not isinstance(cache_shards, int) or cache_shards < 1):
+            raise ValueError(f"cache_shards must be a positive integer or None (every shard), "
+                             f"got {cache_shards!r}")
         self.path = os.fspath(path)
         self.target = target
-        self.cache_shards = cache_shards
         self.include_poses = include_poses
         self.manifest = read_manifest(self.path)
+        self.cache_shards = max(len(self.manifest["shards"]), 1) if cache_shards is None \
+            else cache_shards
+        self.has_visibility = bool(self.manifest.get("visibility"))
         self._members = shard_members(self.manifest)
         shards = self.manifest["shards"]
         for shard in shards:
@@ -113,6 +123,8 @@ class PerceptionDataset(Dataset):
         keys = list(_INPUT_KEYS) + [f"target_{self.target}"]
         if self.include_poses:
             keys.append("agent_poses")
+        if self.has_visibility:
+            keys.append(f"visible_{self.target}")
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as archive:
                 if k not in self._verified:
@@ -148,9 +160,9 @@ class PerceptionDataset(Dataset):
         if missing:
             raise DatasetError(f"{file}: missing members {missing}")
         version = int(archive["schema_version"])
-        if version != SCHEMA_VERSION:
-            raise DatasetError(f"{file}: schema version {version} is not supported; this "
-                               f"hevbook reads version {SCHEMA_VERSION}")
+        if version != self.manifest["schema_version"]:
+            raise DatasetError(f"{file}: schema version {version} is not supported here: the "
+                               f"manifest says version {self.manifest['schema_version']}")
         env = str(archive["env"])
         if env != self.manifest["env"]:
             raise DatasetError(f"{file}: recorded in env {env!r}, the manifest says "
@@ -201,10 +213,12 @@ class PerceptionDataset(Dataset):
         }
         if self.include_poses:
             item["agent_poses"] = torch.from_numpy(a["agent_poses"][j].astype(np.float32))
+        if self.has_visibility:
+            item["visible"] = torch.from_numpy(a[f"visible_{self.target}"][j].copy())
         return item
 
 
-def open_dataset(path: str, target: str = "world", cache_shards: int = 2,
+def open_dataset(path: str, target: str = "world", cache_shards: int | None = 2,
                  include_poses: bool = False) -> PerceptionDataset:
     """Open a recorded perception dataset.
 
@@ -212,7 +226,7 @@ def open_dataset(path: str, target: str = "world", cache_shards: int = 2,
         path: the dataset directory (``hevbook collect --out``).
         target: the frame of ``item["target"]``: ``"world"`` (the Herd's Eye View), ``"ego"``
             or ``"ego_forward"``.
-        cache_shards: how many shards to keep decompressed in memory.
+        cache_shards: how many shards to keep decompressed in memory; ``None``: all of them.
         include_poses: also give each sample's true agent poses (analysis only).
 
     Returns:
@@ -302,3 +316,46 @@ class ShardGroupedSampler(Sampler):
         for g in range(0, len(shards), self.group):
             chosen = self.indices[np.isin(self.shard, shards[g:g + self.group])]
             yield from (int(i) for i in rng.permutation(chosen))
+
+
+class DatasetShuffleSampler(Sampler):
+    """Indices shuffled across the whole dataset every epoch, the alternative to
+    :class:`ShardGroupedSampler`'s mixing of a few shards at a time. Every shard is read in every
+    stretch of the epoch, so the dataset must be held in memory whole: open it with
+    ``cache_shards=None``.
+
+    Args:
+        dataset: a :class:`PerceptionDataset` whose cache holds every shard the indices touch.
+        indices: the sample indices to draw from; default all.
+        seed: the shuffle; call :meth:`set_epoch` to change it every epoch.
+
+    Raises:
+        ValueError: where the dataset's ``cache_shards`` is smaller than the number of shards
+            the indices touch (the shuffle would decompress a shard at almost every sample).
+    """
+
+    def __init__(self, dataset: PerceptionDataset, indices=None, seed: int = 0):
+        self.indices = np.arange(len(dataset)) if indices is None else np.asarray(indices,
+                                                                                   dtype=np.int64)
+        touched = np.unique(dataset.shard_of_sample[self.indices]).size if len(self.indices) \
+            else 0
+        if dataset.cache_shards < touched:
+            raise ValueError(f"DatasetShuffleSampler reads {touched} shards in any order, the "
+                             f"dataset keeps {dataset.cache_shards} in memory; open it with "
+                             f"cache_shards=None (all shards) or use ShardGroupedSampler")
+        self.seed, self.epoch = seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Use the shuffle of ``epoch`` from the next iteration on.
+
+        Args:
+            epoch: the epoch number; with ``seed`` it seeds the shuffle.
+        """
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __iter__(self):
+        rng = np.random.default_rng([self.seed, self.epoch])
+        yield from (int(i) for i in rng.permutation(self.indices))

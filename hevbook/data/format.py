@@ -1,4 +1,5 @@
-"""The perception dataset on disk (schema version 1): a directory of shards and a manifest.
+"""The perception dataset on disk (schema version 2; version 1 is still read): a directory of
+shards and a manifest.
 
 A perception sample is one scene, seen at one decision of an episode: what every agent's cameras
 see, where each camera points on its agent, and the top-down ground truth the perception model
@@ -53,7 +54,11 @@ member                   shape                 dtype      meaning
 ``episode``              ``N``                 int64      episode index in the dataset
 ``step``                 ``N``                 int64      decision index in the episode
 ``env``                  ``()``                str        env name
-``schema_version``       ``()``                int64      :data:`SCHEMA_VERSION`
+``schema_version``       ``()``                int64      the manifest's ``schema_version``
+``visible_world``        ``N, h, w``           bool       cells inside a live camera's frustum, in
+``visible_ego``                                           each frame (:mod:`hevbook.data.visibility`);
+``visible_ego_forward``                                   only where the manifest's ``visibility``
+                                                          is set (version 2)
 =======================  ====================  =========  ========================================
 
 The ground truth is occupancy (a cell is set when any part of a footprint covers it), so it is
@@ -68,14 +73,18 @@ poses out unless asked.
 ``hevbook_version``, ``env``, ``frame`` (of the recording team's controller), ``env_options``
 (every option, resolved), ``policy``, ``seed`` and ``episode_seed_rule`` (episode ``e`` is
 reset with ``seed + e``), ``episodes_requested``, ``episodes_recorded``, ``complete``,
-``samples``, ``samples_per_shard``,
+``samples``, ``samples_per_shard``, ``episode_steps`` (the recording's cap on decisions per
+episode, or null; version 2), ``visibility`` (null, or ``{"max_range", "occlusion"}`` when the
+shards hold the ``visible_*`` masks; version 2),
 ``image_size`` (width, height), ``n_agents``, ``cameras_per_agent``, ``n_cameras``,
 ``camera_agent`` (the agent slot of each camera), ``camera_K`` (3 x 3), ``camera_rotations``
 (``cameras_per_agent x 3 x 3``, camera to body), ``classes`` (ground-truth channel names),
 ``grid_shapes`` (per frame, rows x columns), ``gt_cell_size``, and ``shards``: for each, ``file``,
 ``samples``, ``episodes`` (indices), ``episode_lengths``, ``bytes`` and ``sha256``.
 
-Version history: 1, the first version.
+Version history: 1, the first version. 2 adds the optional per-cell visibility masks
+(``visible_*`` members, the manifest's ``visibility``) and the manifest's ``episode_steps``; a
+version 1 dataset reads as a version 2 one without masks.
 """
 
 from __future__ import annotations
@@ -89,8 +98,10 @@ from typing import Callable
 
 import numpy as np
 
-#: version of this layout; a reader refuses any other.
-SCHEMA_VERSION = 1
+#: version of this layout, the one new recordings are written in.
+SCHEMA_VERSION = 2
+#: the versions a reader accepts (1 has no visibility masks).
+READABLE_SCHEMA_VERSIONS = (1, 2)
 FORMAT_NAME = "hevbook-perception"
 MANIFEST_NAME = "manifest.json"
 TARGET_FRAMES = ("world", "ego", "ego_forward")
@@ -143,6 +154,9 @@ def shard_members(manifest: dict) -> dict[str, tuple[tuple, str]]:
         "episode": ((), "int64"),
         "step": ((), "int64"),
     })
+    if manifest.get("visibility"):
+        for frame in TARGET_FRAMES:
+            members[f"visible_{frame}"] = (tuple(manifest["grid_shapes"][frame]), "bool")
     return members
 
 
@@ -253,9 +267,9 @@ def read_manifest(directory: str) -> dict:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
         raise DatasetError(f"{path}: not a {FORMAT_NAME} manifest")
     version = manifest.get("schema_version")
-    if version != SCHEMA_VERSION:
+    if isinstance(version, bool) or version not in READABLE_SCHEMA_VERSIONS:
         raise DatasetError(f"{path}: schema version {version!r} is not supported; this hevbook "
-                           f"reads version {SCHEMA_VERSION}")
+                           f"reads versions {list(READABLE_SCHEMA_VERSIONS)}")
     missing = [k for k in _MANIFEST_KEYS if k not in manifest]
     if missing:
         raise DatasetError(f"{path}: missing fields {missing}")

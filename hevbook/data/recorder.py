@@ -8,6 +8,12 @@ frames, and writes shards of whole episodes (the layout is in :mod:`hevbook.data
 Episode ``e`` is reset with seed ``seed + e`` and played by a fresh policy (the heuristic, or
 ``RandomPolicy(seed + e)``), so any episode can be replayed alone, and a recording resumed after
 an interruption gives the same samples as one that ran straight through.
+
+For scenes that vary, record many short episodes: ``episode_steps`` stops each episode's
+recording after that many decisions without touching the env (its ``max_steps``, and with it
+the time penalty per decision, stay as they are), and every reset draws a fresh layout from its
+seed. ``visibility=True`` also stores, per sample and frame, which map cells lie inside a live
+camera's frustum (:mod:`hevbook.data.visibility`).
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import numpy as np
 
 from .format import (FORMAT_NAME, MANIFEST_NAME, SCHEMA_VERSION, TARGET_FRAMES, TEMP_PREFIX,
                      DatasetError, read_manifest, shard_name, write_manifest, write_shard)
+from .visibility import visible_cells
 
 #: default shard size target, in samples: about 60 MB of images per shard at the book's
 #: 120 x 56 with 6 cameras, small enough to hold two shards in memory while reading.
@@ -29,7 +36,7 @@ POLICIES = ("heuristic", "random")
 # Fields of the manifest that a resumed recording must share with the one it continues.
 _RESUME_FIELDS = ("env", "frame", "env_options", "policy", "seed", "samples_per_shard",
                   "image_size", "n_cameras", "camera_K", "camera_rotations", "classes",
-                  "grid_shapes")
+                  "grid_shapes", "episode_steps", "visibility")
 
 
 def _default_rig(env, image_size):
@@ -109,7 +116,7 @@ def _episode_policy(policy, env_name: str, episode_seed: int):
 
 
 def _describe(env, env_name, frame, policy, seed, samples_per_shard, episodes, rig,
-              image_size) -> dict:
+              image_size, episode_steps=None, visibility=None) -> dict:
     """The manifest of a new recording (no shards yet)."""
     import hevbook
 
@@ -146,12 +153,15 @@ def _describe(env, env_name, frame, policy, seed, samples_per_shard, episodes, r
         "classes": [c.name for c in env.GT_CHANNELS],
         "grid_shapes": shapes,
         "gt_cell_size": float(env.gt_cell_size),
+        "episode_steps": episode_steps,
+        "visibility": visibility,
         "shards": [],
     }
 
 
 def _record_episode(env, manifest, episode, episode_seed, policy, rig, make_renderer):
-    """Play one episode; returns its samples as stacked arrays (the shard members)."""
+    """Play one episode (the first ``manifest["episode_steps"]`` decisions of it, when set);
+    returns its samples as stacked arrays (the shard members)."""
     cams, cpa, n_agents = manifest["n_cameras"], manifest["cameras_per_agent"], env.n_agents
     width, height = manifest["image_size"]
     K = np.asarray(manifest["camera_K"], dtype=np.float32)
@@ -164,7 +174,12 @@ def _record_episode(env, manifest, episode, episode_seed, policy, rig, make_rend
     rows: dict[str, list] = {k: [] for k in ("images", "camera_valid", "reference_agent",
                                              "agent_poses", *[f"target_{f}" for f in
                                                               TARGET_FRAMES])}
-    while env.agents:
+    limit = manifest.get("episode_steps")
+    visibility = manifest.get("visibility")
+    sensors = {f: env.ground_truth_sensor(f) for f in TARGET_FRAMES} if visibility else {}
+    for f in sensors:
+        rows[f"visible_{f}"] = []
+    while env.agents and (limit is None or len(rows["images"]) < limit):
         alive = np.asarray(env._alive, dtype=bool).copy()
         images = np.zeros((cams, height, width, 3), dtype=np.uint8)
         live = [int(i) for i in np.flatnonzero(alive)]
@@ -192,7 +207,12 @@ def _record_episode(env, manifest, episode, episode_seed, policy, rig, make_rend
         rows["images"].append(images)
         rows["camera_valid"].append(np.repeat(alive, cpa))
         rows["reference_agent"].append(reference)
-        rows["agent_poses"].append(np.array(env.agent_poses(), dtype=np.float64))
+        poses = np.array(env.agent_poses(), dtype=np.float64)
+        rows["agent_poses"].append(poses)
+        for f, sensor in sensors.items():
+            centers = sensor.cell_centers(sensor.poses(poses[reference])[0])
+            rows[f"visible_{f}"].append(visible_cells(centers, poses, alive, rig,
+                                                      visibility["max_range"]))
         obs, *_ = env.step(team(env, obs))
     n = len(rows["images"])
     return {
@@ -206,6 +226,7 @@ def _record_episode(env, manifest, episode, episode_seed, policy, rig, make_rend
         "seed": np.full(n, episode_seed, dtype=np.int64),
         "episode": np.full(n, episode, dtype=np.int64),
         "step": np.arange(n, dtype=np.int64),
+        **{f"visible_{f}": np.stack(rows[f"visible_{f}"]) for f in sensors},
     }
 
 
@@ -213,7 +234,7 @@ def _flush(out, manifest, buffered: list, compresslevel: int) -> None:
     """Write the buffered episodes as the next shard, then the manifest that lists it."""
     arrays = {k: np.concatenate([ep[k] for ep in buffered]) for k in buffered[0]}
     arrays["env"] = np.array(manifest["env"])
-    arrays["schema_version"] = np.array(SCHEMA_VERSION, dtype=np.int64)
+    arrays["schema_version"] = np.array(manifest["schema_version"], dtype=np.int64)
     name = shard_name(len(manifest["shards"]))
     written = write_shard(os.path.join(out, name), arrays, compresslevel=compresslevel)
     episodes = [int(ep["episode"][0]) for ep in buffered]
@@ -284,7 +305,8 @@ def record_dataset(env_name: str, episodes: int, out: str, policy="heuristic", s
                    image_size: tuple[int, int] | None = None, env_options: dict | None = None,
                    frame: str = "world", progress: bool = True,
                    rig_factory: Callable | None = None, renderer_factory: Callable | None = None,
-                   compresslevel: int = 6) -> dict:
+                   compresslevel: int = 6, episode_steps: int | None = None,
+                   visibility: bool = False, visibility_range: float | None = None) -> dict:
     """Record a perception dataset of ``episodes`` episodes into directory ``out``.
 
     Args:
@@ -310,6 +332,13 @@ def record_dataset(env_name: str, episodes: int, out: str, policy="heuristic", s
             ``render_all() -> {agent name: images}`` of the live agents, used instead), made
             after each reset; default :class:`hevbook.render.raster.SceneRenderer`.
         compresslevel: deflate level of the shards (0 to 9).
+        episode_steps: record only the first so many decisions of each episode (short episodes
+            with layouts drawn afresh at every reset); ``None``: every decision. The env's own
+            options, ``max_steps`` among them, are not changed.
+        visibility: also store each sample's per-cell visibility masks, one per frame
+            (:func:`hevbook.data.visibility.visible_cells`, no occlusion).
+        visibility_range: with ``visibility``, the farthest floor distance from a camera that
+            counts as seen, in metres; ``None``: no limit.
 
     Returns:
         The manifest (as written to ``out/manifest.json``).
@@ -326,13 +355,27 @@ def record_dataset(env_name: str, episodes: int, out: str, policy="heuristic", s
                      env_options, frame)
     if not _is_int(compresslevel) or not 0 <= compresslevel <= 9:
         raise ValueError(f"compresslevel must be an integer in [0, 9], got {compresslevel!r}")
+    if episode_steps is not None and (not _is_int(episode_steps) or episode_steps < 1):
+        raise ValueError(f"episode_steps must be a positive integer or None, got "
+                         f"{episode_steps!r}")
+    if not isinstance(visibility, bool):
+        raise ValueError(f"visibility must be True or False, got {visibility!r}")
+    if visibility_range is not None and (isinstance(visibility_range, bool) or not isinstance(
+            visibility_range, (int, float)) or not visibility_range > 0):
+        raise ValueError(f"visibility_range must be a positive number of metres or None, got "
+                         f"{visibility_range!r}")
+    if visibility_range is not None and not visibility:
+        raise ValueError("visibility_range is given but visibility is False; pass "
+                         "visibility=True to record the masks")
     out = os.fspath(out)
     env = make_env(env_name, frame=frame, **(env_options or {}))
     size = tuple(int(v) for v in (image_size or get_profile().image_size))
     rig = (rig_factory or _default_rig)(env, size)
     make_renderer = renderer_factory or _default_renderer
     fresh = _describe(env, env_name, frame, policy, seed, samples_per_shard, episodes, rig,
-                      size)
+                      size, None if episode_steps is None else int(episode_steps),
+                      {"max_range": None if visibility_range is None else float(visibility_range),
+                       "occlusion": False} if visibility else None)
     manifest = _prepare_directory(out, resume, fresh)
     start = manifest["episodes_recorded"]
 
