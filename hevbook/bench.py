@@ -30,8 +30,10 @@ import numpy as np
 
 from .provenance import machine_info, run_machine_info
 
-#: targets of ``bench envs``: the least ratio to mpe2's rate in every frame.
-ENV_TARGETS = {"push_block": 1.5, "dungeon_escape": 1.5, "planar_construction": 0.5}
+#: targets of ``bench envs``: the ratio to mpe2's rate to reach in every frame.
+ENV_TARGETS = {"push_block": 2.5, "dungeon_escape": 2.5, "planar_construction": 1.0}
+#: floors of ``bench envs``: the least ratio to mpe2's rate that is acceptable in any frame.
+ENV_FLOORS = {"push_block": 1.5, "dungeon_escape": 1.5, "planar_construction": 0.5}
 #: options of the benchmarked envs (the paper's defaults), with Planar Construction at its
 #: largest, 16 pucks, so the figure is the worst case.
 BENCH_OPTIONS = {"planar_construction": {"min_pucks": 16, "max_pucks": 16}}
@@ -74,7 +76,7 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
         ``{"machine": ..., "grid_kernels": {"seconds", "from_cache"} (the compiled grid
         kernels' start, see :func:`hevbook.sensors.raster_kernels.warm_up`), "peer": {"name",
         "steps_per_s"} or None, "rows": [{"env", "frame", "agents", "steps_per_s", "ratio",
-        "target"}]}``.
+        "target", "floor"}]}``.
 
     Raises:
         ValueError: for an unknown env or frame.
@@ -122,7 +124,8 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
                                      steps, repeats)
             n_agents = hevbook.make_env(name).n_agents
             rows.append({"env": name, "frame": frame, "agents": n_agents, "options": options,
-                         "steps_per_s": rate, "target": ENV_TARGETS.get(name)})
+                         "steps_per_s": rate, "target": ENV_TARGETS.get(name),
+                         "floor": ENV_FLOORS.get(name)})
             if progress:
                 print(f"{name:<22} {frame:<12} {rate:>10.0f} steps/s", flush=True)
     if peer is not None:
