@@ -6,11 +6,18 @@
   :func:`~hevbook.data.dataset.split_by_episode` holds out whole episodes for validation.
 * :mod:`hevbook.data.format` documents the layout on disk (schema version
   :data:`~hevbook.data.format.SCHEMA_VERSION`).
+* :mod:`hevbook.data.visibility` computes the per-cell visibility masks the recorder can store;
+  :mod:`hevbook.data.augment` flips a sample east-west.
 """
 
-from .dataset import PerceptionDataset, ShardGroupedSampler, open_dataset, split_by_episode
+from .augment import flip_east_west, mirror_camera_order
+from .dataset import (DatasetShuffleSampler, PerceptionDataset, ShardGroupedSampler, open_dataset,
+                      split_by_episode)
 from .format import SCHEMA_VERSION, DatasetError
 from .recorder import DEFAULT_SAMPLES_PER_SHARD, record_dataset
+from .visibility import visible_cells
 
-__all__ = ["DEFAULT_SAMPLES_PER_SHARD", "DatasetError", "PerceptionDataset", "SCHEMA_VERSION",
-           "ShardGroupedSampler", "open_dataset", "record_dataset", "split_by_episode"]
+__all__ = ["DEFAULT_SAMPLES_PER_SHARD", "DatasetError", "DatasetShuffleSampler",
+           "PerceptionDataset", "SCHEMA_VERSION", "ShardGroupedSampler", "flip_east_west",
+           "mirror_camera_order", "open_dataset", "record_dataset", "split_by_episode",
+           "visible_cells"]

@@ -11,11 +11,15 @@ baselines make that visible:
   (computed exactly from the means), so the baseline is as strong as a fixed map can be; the
   goal, which never moves with the arena fixed, is found perfectly, and agents and blocks get
   the cells they occupy most often.
+
+Tuning on the training set flatters the prior beside a model scored at a fixed 0.4. For a fair
+comparison, score it as any model is scored (:func:`hevbook.perception.calibration.score_predictor`)
+through its soft map, :meth:`MapPrior.occupancy_probabilities`, or recalibrate its thresholds on
+a calibration split with :meth:`MapPrior.calibrate`. Both choose thresholds with the same
+function as the model's, :func:`hevbook.perception.calibration.select_thresholds`.
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import torch
@@ -93,19 +97,78 @@ class MapPrior:
             n += 1
         mean = total / n
         candidates = sorted(set(thresholds) | {0.4})
-        best = []
+        # the IoU counts of the fixed map thresholded at each candidate, over those same
+        # samples, exactly from the means (a cell occupied in k of n samples adds k to TP or FN)
+        counts = torch.zeros(len(candidates), mean.shape[0], 3, dtype=torch.float64)
         for c in range(mean.shape[0]):
             m = mean[c]
-            scores = []
-            for t in candidates:
+            for i, t in enumerate(candidates):
                 inside = m >= t
-                tp = float(m[inside].sum()) * n
-                fp = float((1 - m[inside]).sum()) * n
-                fn = float(m[~inside].sum()) * n
-                total_c = tp + fp + fn
-                scores.append(tp / total_c if total_c else -math.inf)
-            best.append(candidates[int(np.argmax(scores))])
+                counts[i, c, 0] = float(m[inside].sum()) * n
+                counts[i, c, 1] = float((1 - m[inside]).sum()) * n
+                counts[i, c, 2] = float(m[~inside].sum()) * n
+        from .calibration import select_thresholds
+
+        best = select_thresholds(counts, candidates)
         return cls(mean.float(), best, dataset.manifest["classes"])
+
+    def occupancy_probabilities(self, batch: dict) -> torch.Tensor:
+        """The prior's soft map, the mean occupancy of every cell, for every sample of a batch:
+        thresholded at ``t`` it is the prior with threshold ``t``, so it can be scored and
+        calibrated as a model is (:func:`hevbook.perception.calibration.score_predictor`).
+
+        Args:
+            batch: a batch as :func:`hevbook.perception.train.collate` makes it.
+
+        Returns:
+            float ``(B, classes, h, w)``.
+
+        Raises:
+            ValueError: where the batch's map is not the prior's shape.
+        """
+        target = batch["target"]
+        if tuple(target.shape[1:]) != tuple(self.occupancy.shape):
+            raise ValueError(f"the prior is {tuple(self.occupancy.shape)}, the batch's targets "
+                             f"are {tuple(target.shape[1:])}")
+        return self.occupancy.to(target.dtype).expand(target.shape[0], *self.occupancy.shape)
+
+    def with_thresholds(self, thresholds) -> "MapPrior":
+        """The same means with other per-class thresholds.
+
+        Args:
+            thresholds: one threshold per class.
+
+        Returns:
+            A new :class:`MapPrior`.
+
+        Raises:
+            ValueError: for another number of thresholds.
+        """
+        return MapPrior(self.occupancy, thresholds, self.classes)
+
+    def calibrate(self, dataset, indices, candidates=None, cells: str = "all") -> "MapPrior":
+        """The prior with its thresholds chosen on a calibration split, by the rule models are
+        calibrated with (:func:`hevbook.perception.calibration.calibrate_thresholds`).
+
+        Args:
+            dataset: a :class:`~hevbook.data.dataset.PerceptionDataset`.
+            indices: the calibration samples (apart from the training and reported ones).
+            candidates: the thresholds to choose among; default
+                :data:`~hevbook.perception.calibration.CANDIDATE_THRESHOLDS`.
+            cells: ``"all"`` or ``"visible"``.
+
+        Returns:
+            A new :class:`MapPrior`.
+
+        Raises:
+            ValueError: as :func:`~hevbook.perception.calibration.calibrate_thresholds`.
+        """
+        from .calibration import CANDIDATE_THRESHOLDS, calibrate_thresholds
+
+        chosen = calibrate_thresholds(self.occupancy_probabilities, dataset, indices,
+                                      CANDIDATE_THRESHOLDS if candidates is None else candidates,
+                                      cells)
+        return self.with_thresholds(chosen)
 
     def probabilities(self, batch: dict) -> torch.Tensor:
         """The prior's fixed map for every sample of a batch, as 0/1 probabilities (so any

@@ -12,6 +12,10 @@ few occupied cells carry the gradient. CVT (:ref:`design notes <design-hev-cvt>`
 agent and block probabilities never rose to the 0.4 threshold with alpha off, while
 ``alpha = 0.75`` (weighting the occupied cells three to one) learned them, so 0.75 is the
 default of :class:`hevbook.perception.train.PerceptionTrainConfig` and ``None`` turns it off.
+
+With ``mask`` the loss counts only the cells it marks (CVT trains on visible cells only,
+filtering its labels by visibility; :mod:`hevbook.data.visibility` gives the mask here):
+``"mean"`` then averages over the marked cells alone.
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ import torch.nn.functional as F
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float = 2.0,
-                       alpha: float | None = 0.75, reduction: str = "mean") -> torch.Tensor:
+                       alpha: float | None = 0.75, reduction: str = "mean",
+                       mask: torch.Tensor | None = None) -> torch.Tensor:
     """The sigmoid focal loss of logits against 0/1 (or soft) targets.
 
     Args:
@@ -31,13 +36,17 @@ def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float 
         alpha: the weight of positive cells, in [0, 1]; ``None`` for no weighting (CVT's
             "alpha off").
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
+        mask: count only the elements where it is True; bool, broadcastable to the logits'
+            shape (a ``(B, 1, h, w)`` visibility mask for ``(B, classes, h, w)`` logits).
+            ``"mean"`` divides by the number of elements counted (and gives 0 when there are
+            none); ``"none"`` gives 0 where the mask is False. ``None``: every element.
 
     Returns:
         The loss, a scalar (or per element with ``reduction="none"``).
 
     Raises:
-        ValueError: for mismatched shapes, a negative ``gamma``, an ``alpha`` outside [0, 1]
-            or an unknown ``reduction``.
+        ValueError: for mismatched shapes, a negative ``gamma``, an ``alpha`` outside [0, 1],
+            an unknown ``reduction`` or a mask that does not broadcast to the logits.
     """
     if logits.shape != target.shape:
         raise ValueError(f"logits {tuple(logits.shape)} and target {tuple(target.shape)} "
@@ -56,6 +65,16 @@ def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float 
     loss = ce * (1 - p_t) ** gamma
     if alpha is not None:
         loss = loss * (alpha * target + (1 - alpha) * (1 - target))
+    if mask is not None:
+        mask = torch.as_tensor(mask, device=loss.device)
+        try:
+            mask = torch.broadcast_to(mask.bool(), loss.shape)
+        except RuntimeError:
+            raise ValueError(f"mask {tuple(mask.shape)} does not broadcast to the logits' shape "
+                             f"{tuple(loss.shape)}") from None
+        loss = loss * mask.to(loss.dtype)
+        if reduction == "mean":
+            return loss.sum() / mask.sum().clamp(min=1).to(loss.dtype)
     if reduction == "mean":
         return loss.mean()
     if reduction == "sum":

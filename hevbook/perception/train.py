@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 import torch
 
 from ..data import ShardGroupedSampler, open_dataset, split_by_episode
+from ..data.augment import flip_east_west
+from ..data.dataset import DatasetShuffleSampler
 from ..data.format import TARGET_FRAMES, write_atomic
 from .losses import sigmoid_focal_loss
 from .metrics import THRESHOLDS, IoUMeter
@@ -44,6 +46,12 @@ CONFIG_NAME, CHECKPOINT_NAME, MODEL_NAME = "config.json", "checkpoint.pt", "mode
 HISTORY_NAME, METRICS_NAME = "history.json", "metrics.json"
 #: fields that may change when a run is resumed (they do not change what is computed).
 RESUMABLE_CHANGES = ("threads", "max_minutes", "checkpoint_every", "device")
+#: the cells the loss counts: every cell, or only those inside a live camera's frustum.
+LOSS_CELLS = ("all", "visible")
+#: the orders of the training samples: a few shards at a time, or the whole dataset at once.
+SAMPLERS = ("shard_grouped", "shuffle")
+#: fields added after the first runs were saved, with the value an older ``config.json`` means.
+_LATER_FIELDS = {"loss_cells": "all", "sampler": "shard_grouped", "flip_east_west": 0.0}
 
 
 @dataclass
@@ -73,6 +81,14 @@ class PerceptionTrainConfig:
         checkpoint_every: steps between checkpoints.
         max_minutes: stop this invocation (checkpointed, resumable) after so many minutes of
             training; ``None`` for no limit.
+        loss_cells: ``"all"`` (every cell counts in the loss) or ``"visible"`` (only the cells
+            inside a live camera's frustum; the dataset must have been recorded with
+            visibility).
+        sampler: ``"shard_grouped"`` (:class:`~hevbook.data.dataset.ShardGroupedSampler`, two
+            shards at a time) or ``"shuffle"`` (:class:`~hevbook.data.dataset.DatasetShuffleSampler`
+            across the whole dataset, which is then held in memory).
+        flip_east_west: the probability of training on a sample's east-west mirror
+            (:func:`hevbook.data.augment.flip_east_west`), in [0, 1); 0: never.
         model: the model's sizes; ``classes``, ``map_size`` and ``n_cameras`` are taken from the
             dataset.
     """
@@ -97,6 +113,9 @@ class PerceptionTrainConfig:
     device: str = "auto"
     checkpoint_every: int = 200
     max_minutes: float | None = None
+    loss_cells: str = "all"
+    sampler: str = "shard_grouped"
+    flip_east_west: float = 0.0
     model: HEVCVTConfig = field(default_factory=HEVCVTConfig)
 
     def __post_init__(self):
@@ -123,6 +142,14 @@ class PerceptionTrainConfig:
                                              or self.max_minutes <= 0):
             raise ValueError(f"max_minutes must be a positive number or None, got "
                              f"{self.max_minutes!r}")
+        if self.loss_cells not in LOSS_CELLS:
+            raise ValueError(f"unknown loss_cells {self.loss_cells!r}; allowed: {list(LOSS_CELLS)}")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"unknown sampler {self.sampler!r}; allowed: {list(SAMPLERS)}")
+        if isinstance(self.flip_east_west, bool) or not isinstance(
+                self.flip_east_west, (int, float)) or not 0 <= self.flip_east_west < 1:
+            raise ValueError(f"flip_east_west must be a probability in [0, 1), got "
+                             f"{self.flip_east_west!r}")
         resolve_device(self.device)  # a bad or unavailable device fails now
         # the loss checks gamma and alpha; check them now rather than at the first step
         sigmoid_focal_loss(torch.zeros(1), torch.zeros(1), self.focal_gamma, self.focal_alpha)
@@ -207,11 +234,13 @@ def collate(items: list[dict]) -> dict:
 
     Returns:
         ``images`` ``(B, N, 3, H, W)``, ``intrinsics``, ``rotations`` ``(B, N, 3, 3)``,
-        ``camera_valid`` ``(B, N)``, ``target`` ``(B, classes, h, w)``, and ``episode`` and
-        ``step`` as int64 ``(B,)``.
+        ``camera_valid`` ``(B, N)``, ``target`` ``(B, classes, h, w)``, ``episode`` and
+        ``step`` as int64 ``(B,)``, and ``visible`` bool ``(B, h, w)`` where every item has it.
     """
     batch = {k: torch.stack([it[k] for it in items])
              for k in ("images", "intrinsics", "rotations", "camera_valid", "target")}
+    if items and all("visible" in it for it in items):
+        batch["visible"] = torch.stack([it["visible"] for it in items])
     for k in ("episode", "step"):
         batch[k] = torch.tensor([it[k] for it in items], dtype=torch.int64)
     return batch
@@ -235,7 +264,8 @@ def model_probabilities(model: HEVCVT):
 
 
 def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRESHOLDS,
-             progress: bool = False) -> dict:
+             progress: bool = False, visible_cells: bool = False,
+             class_thresholds: dict | None = None) -> dict:
     """IoU of a predictor over samples of a dataset (CVT's convention, pooled over them).
 
     Args:
@@ -248,13 +278,18 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
         batch_size: samples per batch.
         thresholds: IoU thresholds.
         progress: show a progress bar (on stdout).
+        visible_cells: also count on the visible cells alone, reported under keys prefixed
+            ``visible/`` (the dataset must have been recorded with visibility).
+        class_thresholds: named sets of per-class thresholds (see
+            :class:`~hevbook.perception.metrics.IoUMeter`).
 
     Returns:
         :meth:`IoUMeter.compute <hevbook.perception.metrics.IoUMeter.compute>`'s dict, plus
-        ``"samples"``.
+        ``"samples"`` (and the ``visible/`` keys).
 
     Raises:
-        ValueError: for no samples or a bad batch size.
+        ValueError: for no samples, a bad batch size, or ``visible_cells`` on a dataset without
+            visibility masks.
     """
     from tqdm import tqdm
 
@@ -263,24 +298,35 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
         raise ValueError("evaluate needs at least one sample")
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    if visible_cells and not getattr(dataset, "has_visibility", False):
+        raise ValueError(f"visible_cells=True, but the dataset at {getattr(dataset, 'path', '?')} "
+                         f"was recorded without visibility masks (record_dataset(..., "
+                         f"visibility=True))")
     model = predictor if isinstance(predictor, HEVCVT) else getattr(predictor, "model", None)
     if isinstance(predictor, HEVCVT):
         predictor = model_probabilities(predictor)
     was_training = model.training if model is not None else False
     if model is not None:
         model.eval()
-    meter = IoUMeter(dataset.manifest["classes"], thresholds)
+    meter = IoUMeter(dataset.manifest["classes"], thresholds, class_thresholds)
+    seen = IoUMeter(dataset.manifest["classes"], thresholds, class_thresholds) \
+        if visible_cells else None
     try:
         with torch.no_grad():
             for start in tqdm(range(0, len(indices), batch_size), desc="validate",
                               disable=not progress, file=sys.stdout, leave=False):
                 batch = collate([dataset[i] for i in indices[start:start + batch_size]])
-                meter.update(predictor(batch), batch["target"])
+                probabilities = predictor(batch)
+                meter.update(probabilities, batch["target"])
+                if seen is not None:
+                    seen.update(probabilities, batch["target"], batch["visible"])
     finally:
         if model is not None:
             model.train(was_training)
     out = meter.compute()
     out["samples"] = len(indices)
+    if seen is not None:
+        out.update({f"visible/{k}": v for k, v in seen.compute().items()})
     return out
 
 
@@ -335,6 +381,7 @@ def load_model(run_dir: str, file: str = MODEL_NAME) -> HEVCVT:
 
 def _check_resume(config: PerceptionTrainConfig, saved: dict) -> None:
     now = config.to_dict()
+    saved = {**_LATER_FIELDS, **saved}  # a run saved before these fields existed used these
     changed = sorted(k for k in set(now) | set(saved)
                      if k not in RESUMABLE_CHANGES and now.get(k) != saved.get(k))
     if changed:
@@ -376,7 +423,12 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
     elif os.path.exists(config_path):
         raise ValueError(f"{out} already holds a run ({CONFIG_NAME} is there); pass --resume "
                          f"to continue it, or choose another --out")
-    dataset = open_dataset(config.data, target=config.target)
+    dataset = open_dataset(config.data, target=config.target,
+                           cache_shards=None if config.sampler == "shuffle" else 2)
+    if config.loss_cells == "visible" and not dataset.has_visibility:
+        raise ValueError(f"loss_cells='visible' needs visibility masks; the dataset at "
+                         f"{config.data} was recorded without them (record_dataset(..., "
+                         f"visibility=True))")
     train_idx, val_idx = split_by_episode(dataset, config.val_fraction, seed=config.seed)
     spe = len(train_idx) // config.batch_size
     if spe < 1:
@@ -441,7 +493,18 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
             return metrics
 
         model.train()
-        sampler = ShardGroupedSampler(dataset, train_idx, seed=config.seed)
+        if config.sampler == "shuffle":
+            sampler = DatasetShuffleSampler(dataset, train_idx, seed=config.seed)
+        else:
+            sampler = ShardGroupedSampler(dataset, train_idx, seed=config.seed)
+
+        def training_item(i: int, epoch: int):
+            item = dataset[i]
+            if config.flip_east_west:  # the flip of sample i in an epoch is seeded by both
+                draw = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch * 7919 + i)
+                if float(torch.rand((), generator=draw)) < config.flip_east_west:
+                    item = flip_east_west(item, dataset.manifest)
+            return item
         bar = tqdm(total=config.steps, initial=step, disable=not progress, desc="train",
                    unit="step", dynamic_ncols=True)
         ran, start_invocation = 0, time.perf_counter()
@@ -460,12 +523,14 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
                         stopped = True
                         break
                     t0 = time.perf_counter()
-                    batch = to_device(collate([dataset[i] for i in order[
+                    batch = to_device(collate([training_item(i, epoch) for i in order[
                         b * config.batch_size:(b + 1) * config.batch_size]]), device)
                     logits = model(batch["images"], batch["intrinsics"], batch["rotations"],
                                    batch["camera_valid"])
-                    loss = sigmoid_focal_loss(logits, batch["target"], config.focal_gamma,
-                                              config.focal_alpha)
+                    loss = sigmoid_focal_loss(
+                        logits, batch["target"], config.focal_gamma, config.focal_alpha,
+                        mask=batch["visible"].unsqueeze(1) if config.loss_cells == "visible"
+                        else None)
                     if not torch.isfinite(loss):
                         raise FloatingPointError(f"loss became {loss.item()} at step {step}")
                     optimizer.zero_grad(set_to_none=True)
@@ -528,7 +593,7 @@ def count_parameters(config: HEVCVTConfig) -> int:
     return HEVCVT(config).parameter_count()
 
 
-__all__ = ["RESUMABLE_CHANGES", "PerceptionTrainConfig", "build_model", "collate",
+__all__ = ["LOSS_CELLS", "RESUMABLE_CHANGES", "SAMPLERS", "PerceptionTrainConfig", "build_model", "collate",
            "count_parameters", "evaluate", "load_model", "model_probabilities",
            "train_perception"]
 
