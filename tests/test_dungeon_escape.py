@@ -362,6 +362,47 @@ def test_step_limit_truncates():
     assert all(truncs.values()) and not any(terms.values()) and env.agents == []
 
 
+# -- the has-key signal -----------------------------------------------------------------------
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_key_signal_channel_tells_every_frame_the_same(backend):
+    """With ``key_signal="channel"`` a fixed probe, the maximum of the ``has_key`` channel,
+    reads "I carry the key" exactly in every frame; the key channel no longer draws the key at
+    its carrier, while the state and the ground truth still do."""
+    envs = {f: make(f, key_signal="channel", grid_backend=backend) for f in FRAMES}
+    drawn = make("ego")
+    for env in (*envs.values(), drawn):
+        env.reset(seed=3)
+    assert all(env.observation_space("agent_1").shape == (8, 32, 32) for env in envs.values())
+    assert envs["world"].channel_names[-1] == "has_key"
+    assert envs["world"].state_space.shape == drawn.state_space.shape == (6, 32, 32)
+    for frame, env in envs.items():
+        sacrifice(env, "agent_0")
+        key = env.key_position
+        o = env.grid_observation("agent_1", "world")  # (behind agent_1 in ego_forward)
+        assert o[-1].max() == 0.0 and o[4].max() == 1.0  # the key lies on the floor
+        place(env, "agent_1", key + (0.0, 1.2))
+        step_until(env, "key_picked", drive("agent_1", lambda e: key - e.agent_poses()[1, :2]))
+        assert env.key_carrier == "agent_1"
+        obs = env.observations()
+        assert obs["agent_1"][-1].min() == obs["agent_1"][-1].max() == 1.0, frame
+        assert obs["agent_2"][-1].max() == 0.0, frame
+        assert all(o[4].max() == 0.0 for o in obs.values()), frame  # not drawn at the carrier
+        assert env.state()[3].max() == 1.0 and env.ground_truth()[1].max() == 1.0
+        for other in FRAMES:  # the same probe in every frame's grid of the same scene
+            assert env.grid_observation("agent_1", other)[-1].max() == 1.0
+            assert env.grid_observation("agent_2", other)[-1].max() == 0.0
+    # the default draws the key at its carrier: in the ego frame, at the grid's centre
+    sacrifice(drawn, "agent_0")
+    key = drawn.key_position
+    place(drawn, "agent_1", key + (0.0, 1.2))
+    step_until(drawn, "key_picked", drive("agent_1", lambda e: key - e.agent_poses()[1, :2]))
+    o = drawn.observe("agent_1")
+    assert o.shape == (7, 32, 32) and o[4, 15:17, 15:17].max() == 1.0
+    with pytest.raises(ValueError, match=r"key_signal='flag'.*allowed: one of \['drawn', "
+                                         r"'channel'\]"):
+        make_env("dungeon_escape", key_signal="flag")
+
+
 # -- options ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("options, shown", [
     ({"n_agents": 1}, "n_agents=1"), ({"n_agents": 7}, "n_agents=7"),

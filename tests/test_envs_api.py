@@ -106,7 +106,7 @@ def test_unknown_names_are_refused_with_what_is_allowed():
     with pytest.raises(ValueError, match=r"unknown option 'agents'.*allowed: \[.*'n_agents'"):
         hevbook.make_env("push_block", agents=3)
     with pytest.raises(ValueError, match=r"unknown preset 'huge'.*allowed: \['book', "
-                       r"'book_gap1', 'book_gap2.5', 'small', 'tiny'\]"):
+                       r"'book_gap1', 'book_gap2.5', 'coop', 'small', 'tiny'\]"):
         hevbook.make_env("push_block", preset="huge")
 
 
@@ -117,6 +117,10 @@ def test_unknown_names_are_refused_with_what_is_allowed():
     ("max_steps", -1, r"an integer in \[1, 100000\]"),
     ("rotate_arena", "yes", "True or False"),
     ("block_counts", (2, 2), "three integers"),
+    ("controller", "ego", r"None \(the frame's own.*\['compass', 'turn'\]"),
+    ("ego_extent", 0.05, r"a number in \[0.1, 1.0\]"),
+    ("ego_extent_mode", "crop", r"one of \['mask', 'finer'\]"),
+    ("heading_marker", "yes", "True or False"),
 ])
 def test_out_of_range_options_name_the_value(option, value, allowed):
     with pytest.raises(ValueError, match=rf"option {option}={re.escape(repr(value))} .*allowed: "
@@ -181,3 +185,144 @@ def test_deliveries_count_the_objects_a_scripted_team_brings_home(env_name):
     expected = env.n_pucks if env_name == "planar_construction" else 1
     assert played["delivered"][1] == expected
     assert env.count_deliveries(["sacrifice", "key_picked", "portal"]) == 0
+
+
+# -- the frame options (hevbook.envs.base.frame_options) -------------------------------------
+CONTROLLER_PAIRS = [("world", "turn"), ("ego", "compass"), ("ego_forward", "compass")]
+
+
+@pytest.mark.parametrize("name", ENVS)
+@pytest.mark.parametrize("frame, controller", CONTROLLER_PAIRS)
+def test_the_controller_option_sets_the_action_space_whatever_the_frame(name, frame, controller):
+    env = hevbook.make_env(name, frame=frame, controller=controller)
+    space = env.action_space("agent_0")
+    assert env.controller == controller and env.frame == frame
+    if controller == "compass":
+        assert list(space.nvec) == [3, 3]
+    else:
+        assert space.n == 7
+    own = hevbook.make_env(name, frame=frame)
+    assert env.observation_space("agent_0") == own.observation_space("agent_0")
+    assert own.controller == ("compass" if frame == "world" else "turn")
+    # random actions of the controller's space step; the other controller's are refused
+    obs, _ = env.reset(seed=0)
+    space.seed(0)
+    for _ in range(30):
+        obs, *_ = env.step({a: space.sample() for a in env.agents})
+        if not env.agents:
+            break
+    assert all(o.shape == own.observation_space("agent_0").shape for o in obs.values())
+    env.reset(seed=0)
+    wrong = 1 if controller == "compass" else np.array([1, 0])
+    with pytest.raises(ValueError, match="outside the action space"):
+        env.step({a: wrong for a in env.agents})
+
+
+@pytest.mark.parametrize("frame, controller", CONTROLLER_PAIRS)
+def test_a_compass_agent_moves_along_the_compass_and_a_turning_one_turns(frame, controller):
+    env = hevbook.make_env("push_block", frame=frame, controller=controller, rotate_arena=False)
+    env.reset(seed=0)
+    start = env.agent_poses().copy()
+    action = np.array([1, 0]) if controller == "compass" else 3  # north / turn left
+    for _ in range(3):
+        env.step({a: action for a in env.agents})
+    end = env.agent_poses()
+    if controller == "compass":
+        assert np.allclose(end[:, 2] % (2 * np.pi), np.pi / 2)
+        assert (end[:, 1] - start[:, 1] > 1.0).all()
+    else:
+        turned = (end[:, 2] - start[:, 2]) % (2 * np.pi)
+        assert np.allclose(turned, 3 * np.radians(20.0), atol=1e-6)
+        assert np.abs(end[:, :2] - start[:, :2]).max() < 0.2
+
+
+@pytest.mark.parametrize("name, preset", [("push_block", "coop"), ("dungeon_escape", None),
+                                          ("planar_construction", "small")])
+@pytest.mark.parametrize("frame, controller", [("world", "turn"), ("ego", "compass")])
+def test_scripted_teams_work_with_either_controller_in_either_frame(name, preset, frame,
+                                                                     controller):
+    from hevbook.envs.heuristics import heuristic_policy
+    from hevbook.envs.rollout import run_episode
+    env = hevbook.make_env(name, frame=frame, controller=controller, preset=preset)
+    results = [run_episode(env, heuristic_policy(name), seed=s) for s in range(3)]
+    assert any(r.success for r in results), (name, frame, controller, results)
+
+
+def _put(env, body, xy, angle=None, control=None):
+    """Teleport a body (and an agent's control body) and forget the poses read before."""
+    for b in (body, control):
+        if b is not None:
+            b.position = tuple(xy)
+            b.velocity = (0.0, 0.0)
+    if angle is not None:
+        body.angle = angle
+    env._world.space.reindex_shapes_for_body(body)
+    env._world._batch_key = None
+    env._poses_world = None
+
+
+def _scene(frame, **options):
+    """Push Block ``coop`` (15 x 15), fixed arena: agent_0 at the centre facing north, the
+    size-1 block 5 east of it (outside half the ego extent: 15.36 / 4 = 3.84 each way, inside
+    the full one), the size-2 block 2.5 west (inside both), the other agents out of the way."""
+    env = hevbook.make_env("push_block", frame=frame, preset="coop", rotate_arena=False,
+                           **options)
+    env.reset(seed=0)
+    blocks = {size: body for body, size in env.blocks.values()}
+    _put(env, blocks[1], (5.0, 0.0), 0.0)
+    _put(env, blocks[2], (-2.5, 0.0), 0.0)
+    for i, xy in ((0, (0.0, 0.0)), (1, (-5.5, 5.5)), (2, (5.5, 5.5))):
+        _put(env, env._bodies[i], xy, np.pi / 2, env._controls[i])
+    return env
+
+
+@pytest.mark.parametrize("mode", ["mask", "finer"])
+@pytest.mark.parametrize("frame", ["ego", "ego_forward"])
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_half_ego_extent_hides_what_lies_beyond_it(mode, frame, backend):
+    half = _scene(frame, ego_extent=0.5, ego_extent_mode=mode, grid_backend=backend)
+    full = _scene(frame, grid_backend=backend)
+    block = half.channel_names.index("block")
+    o_half, o_full = half.observe("agent_0"), full.observe("agent_0")
+    assert o_half.shape == o_full.shape == (5, 32, 32)  # the same network input either way
+    def values(o):  # the block sizes drawn: 1/3 and 2/3
+        return {round(float(v), 3) for v in np.unique(o[block]) if v > 0}
+
+    assert values(o_full) == {0.333, 0.667}  # both blocks in the full ego grid
+    assert values(o_half) == {0.667}  # only the near one at half extent
+    assert o_half[half.channel_names.index("self")].max() == 1.0  # the agent itself is seen
+    world = half.grid_observation("agent_0", "world")
+    assert values(world) == {0.333, 0.667}  # the world grid, full extent, sees both
+    assert np.array_equal(half.state(), full.state())  # the critic's state is not cut
+    if mode == "mask":  # the same cells: inside the window the grids agree, outside all blank
+        mask = half._ego_masks[frame]
+        assert mask.sum() == 16 * 16
+        assert np.array_equal(o_half, o_full * mask)
+    else:
+        assert half.sensor.cell_size == pytest.approx(full.sensor.cell_size / 2)
+
+
+def test_ego_extent_is_refused_in_the_world_frame():
+    with pytest.raises(ValueError, match=r"ego_extent=0.5 applies to the ego frames.*allowed"):
+        hevbook.make_env("push_block", frame="world", ego_extent=0.5)
+
+
+@pytest.mark.parametrize("name", ENVS)
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_heading_markers_show_each_agent_s_heading_in_the_world_grid(name, backend):
+    env = hevbook.make_env(name, frame="world", heading_marker=True, grid_backend=backend)
+    plain = hevbook.make_env(name, frame="world", grid_backend=backend)
+    for e in (env, plain):
+        e.reset(seed=1)
+    self_ch = env.channel_names.index("self")
+    for agent in env.agents:
+        i = env.agent_name_mapping[agent]
+        x, y, heading = env.agent_poses()[i]
+        marked, bare = env.observe(agent)[self_ch], plain.observe(agent)[self_ch]
+        extra = (marked > 0) & (bare == 0)
+        assert extra.any() and (marked >= bare).all()
+        centers = env.sensor.cell_centers(env.sensor.poses(env.agent_poses()[:1])[0])
+        ahead = (centers[extra] - (x, y)) @ (np.cos(heading), np.sin(heading))
+        assert (ahead > 0).all(), (name, agent)  # every marker cell lies in front of the agent
+    assert not np.array_equal(env.state(), plain.state())
+    assert np.array_equal(env.ground_truth(), plain.ground_truth())  # the target is unchanged

@@ -332,3 +332,12 @@ def test_heuristic_team_beats_random_agents():
     heuristic = evaluate_policy(env, heuristic_policy("planar_construction"), range(3))
     random = evaluate_policy(env, RandomPolicy(0), range(3))
     assert heuristic["return"] > random["return"] + 5.0, (heuristic, random)
+
+
+@pytest.mark.parametrize("frame", ["world", "ego"])
+def test_the_scripted_team_finishes_few_pucks_well_inside_the_limit(frame):
+    """``few_pucks``: episodes that end, so that episode length can compare frames."""
+    env = hevbook.make_env("planar_construction", frame=frame, preset="few_pucks")
+    assert (env.options["min_pucks"], env.options["max_pucks"]) == (1, 2)
+    result = evaluate_policy(env, heuristic_policy("planar_construction"), range(6))
+    assert result["success"] == 1.0 and result["length"] < env.max_steps / 2, result

@@ -123,7 +123,7 @@ def _block_gaps(env):
     return np.array(gaps)
 
 
-@pytest.mark.parametrize("preset", [None, "book", "small"])
+@pytest.mark.parametrize("preset", [None, "book", "small", "coop"])
 def test_no_block_starts_touching_the_goal_and_every_layout_places(preset):
     env = hevbook.make_env("push_block", preset=preset)
     for seed in range(60):
@@ -143,3 +143,43 @@ def test_block_goal_gap_puts_blocks_near_the_goal():
     assert (gaps > 0.2).all() and (gaps <= 1.0 + (np.sqrt(2) - 1) / 2 + 1e-6).all()
     with pytest.raises(ValueError, match=r"block_goal_gap=0.1 .*allowed: None or a number"):
         hevbook.make_env("push_block", block_goal_gap=0.1)
+
+
+def _teleport(env, body, xy, angle=0.0, control=None):
+    for b in (body, control):
+        if b is not None:
+            b.position, b.velocity = tuple(xy), (0.0, 0.0)
+    body.angle = angle
+    env._world.space.reindex_shapes_for_body(body)
+
+
+@pytest.mark.parametrize("pushers", [1, 2])
+def test_coop_needs_two_agents_to_move_its_size_two_block(pushers):
+    """In ``coop`` one agent pushing the size-2 block for 20 decisions leaves it where it was;
+    two side by side move it."""
+    env = hevbook.make_env("push_block", preset="coop", rotate_arena=False)
+    assert env.n_agents == 3
+    env.reset(seed=0)
+    assert sorted(size for _, _, size in env.block_states()) == [1, 2]
+    blocks = {size: body for body, size in env.blocks.values()}
+    _teleport(env, blocks[2], (0.0, 0.0))
+    _teleport(env, blocks[1], (-5.0, 5.0))
+    spots = [(-1.6, 0.52), (-1.6, -0.52)][:pushers] + [(5.0, 5.0), (3.0, 5.0)][:3 - pushers]
+    for i, xy in enumerate(spots):
+        _teleport(env, env._bodies[i], xy, 0.0, env._controls[i])
+    for _ in range(20):
+        env.step({a: (np.array([0, 1]) if env.agent_name_mapping[a] < pushers
+                      else np.array([0, 0])) for a in env.agents})
+    moved = float(blocks[2].position.x)
+    if pushers == 1:
+        assert abs(moved) < 0.05, moved
+    else:
+        assert moved > 1.0, moved
+
+
+@pytest.mark.parametrize("frame", ["world", "ego"])
+def test_the_scripted_team_finishes_coop(frame):
+    env = hevbook.make_env("push_block", frame=frame, preset="coop", rotate_arena=False)
+    result = evaluate_policy(env, heuristic_policy("push_block"), range(6))
+    assert result["success"] >= (1.0 if frame == "world" else 0.66), result
+    assert result["length"] < env.max_steps, result

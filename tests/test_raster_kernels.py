@@ -84,12 +84,27 @@ def test_random_scenes_give_identical_grids(frame, shape, cell):
     assert grids > 800
 
 
+#: the frame options (hevbook.envs.base.frame_options) and Dungeon Escape's has-key channel:
+#: each env and frame is also compared with them set, the controller swapped
+FRAME_OPTIONS = {"heading_marker": True, "ego_extent": 0.5}
+OPTION_CASES = [({}, None), (FRAME_OPTIONS, "mask"), (FRAME_OPTIONS, "finer")]
+
+
 @pytest.mark.parametrize("name", sorted(hevbook.ENV_NAMES))
 @pytest.mark.parametrize("frame", hevbook.FRAMES)
-def test_envs_observe_the_same_with_both_backends(name, frame):
+@pytest.mark.parametrize("case", range(len(OPTION_CASES)))
+def test_envs_observe_the_same_with_both_backends(name, frame, case):
     """The scripted team (blocks scored, sacrifices, the key carried, pucks placed) and random
-    actions, the same actions for both envs."""
+    actions, the same actions for both envs; with the frame options, too."""
     options = {"min_pucks": 16, "max_pucks": 16} if name == "planar_construction" else {}
+    extra, mode = OPTION_CASES[case]
+    if extra:
+        options.update(extra, ego_extent_mode=mode,
+                       controller="turn" if frame == "world" else "compass")
+        if frame == "world":
+            options["ego_extent"] = 1.0
+        if name == "dungeon_escape":
+            options["key_signal"] = "channel"
     envs = {backend: hevbook.make_env(name, frame=frame, grid_backend=backend, **options)
             for backend in ("numba", "numpy")}
     fast, ref = envs["numba"], envs["numpy"]
@@ -116,7 +131,7 @@ def test_envs_observe_the_same_with_both_backends(name, frame):
             if policy is not None:
                 actions = policy(ref)
             else:
-                actions = {a: (rng.integers(0, 3, 2) if frame == "world"
+                actions = {a: (rng.integers(0, 3, 2) if ref.controller == "compass"
                                else int(rng.integers(7))) for a in ref.agents}
             results = {b: env.step(actions) for b, env in envs.items()}
             assert results["numba"][1] == results["numpy"][1]  # rewards

@@ -11,6 +11,13 @@ rules read the same in every env:
 * ``ego`` and ``ego_forward`` agents act with ``Discrete(7)``: no-op, forward, back, turn left,
   turn right, strafe left, strafe right; turns are 200 deg/s, strafes push at 0.75 of forward.
 * One ``step()`` is one decision: the action is held for 5 physics steps of 0.02 s.
+
+The controller follows the frame unless the ``controller`` option says otherwise
+(:func:`frame_options`, shared by every env): ``"compass"`` is the world agents' controller and
+``"turn"`` the ego agents', so that a frame's observations can be paired with the other
+frame's controller (the action space follows the controller). The same options give the ego
+grids an extent of their own (``ego_extent``) and can mark every agent's heading in the RL grids
+(``heading_marker``).
 """
 
 from __future__ import annotations
@@ -132,6 +139,74 @@ def camera_options(yaws: tuple) -> dict[str, Option]:
     }
 
 
+#: the two controllers: ``compass`` snaps to a compass heading and pushes (``MultiDiscrete([3,
+#: 3])``), ``turn`` turns, goes and strafes (``Discrete(7)``, :data:`EGO_ACTIONS`)
+CONTROLLERS = ("compass", "turn")
+#: how ``ego_extent`` shrinks what an ego grid covers: ``mask`` keeps its cells and blanks those
+#: outside the smaller window, ``finer`` keeps the cell count and shrinks the cells
+EGO_EXTENT_MODES = ("mask", "finer")
+#: least side of the heading marker's square (``heading_marker``), world units
+HEADING_MARKER_SIZE = 0.5
+
+
+def _controller(x) -> str | None:
+    if x is None or (isinstance(x, str) and x in CONTROLLERS):
+        return None
+    return f"None (the frame's own: compass in world, turn in the ego frames) or one of " \
+           f"{list(CONTROLLERS)}"
+
+
+def _ego_extent_mode(x) -> str | None:
+    return None if isinstance(x, str) and x in EGO_EXTENT_MODES else \
+        f"one of {list(EGO_EXTENT_MODES)}"
+
+
+def _fraction(x) -> str | None:
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) \
+            or not 0.1 <= float(x) <= 1.0:
+        return "a number in [0.1, 1.0] (a fraction of the world grid's side)"
+    return None
+
+
+def frame_options() -> dict[str, Option]:
+    """The options every env shares for separating what a frame sees from how agents move
+    (issue 21's ablations); their defaults keep each frame's own controller and full grids.
+
+    * ``controller``: ``None`` pairs the controller with the frame (``compass`` for ``world``,
+      ``turn`` for ``ego`` and ``ego_forward``); ``"compass"`` or ``"turn"`` sets it, and the
+      action space follows it.
+    * ``ego_extent``: the side of the ``ego`` and ``ego_forward`` grids as a fraction of the
+      world grid's (1: the same extent). ``ego_extent_mode`` says how: ``"mask"`` keeps the
+      cells (size and count: the same network, the same resolution) and blanks every cell
+      outside the smaller grid's window (:meth:`~hevbook.sensors.grid.GridSensor.window_mask`),
+      so only the area seen changes; ``"finer"`` keeps the cell count and shrinks the cells, so
+      the agent sees less but in more detail. The world frame refuses an extent below 1.
+    * ``heading_marker``: draw a square (``HEADING_MARKER_SIZE`` or one RL cell a side,
+      whichever is larger) of each agent's own kind just in front of it in the RL grids and
+      the state (not in the ground truth), so that an agent's heading can be read in every
+      frame: a 1 x 1 box or a disc shows it only up to a quarter turn or not at all, which the
+      ``turn`` controller needs in the world frame.
+
+    Returns:
+        ``{"controller", "ego_extent", "ego_extent_mode", "heading_marker"}`` as
+        :class:`Option` objects.
+    """
+    return {
+        "controller": Option(None, _controller,
+                             "None (the frame's: compass in world, turn in ego frames), "
+                             "'compass' or 'turn'; the action space follows it"),
+        "ego_extent": Option(1.0, _fraction,
+                             "side of the ego grids as a fraction of the world grid's "
+                             "(ego frames only)"),
+        "ego_extent_mode": Option("mask", _ego_extent_mode,
+                                  "'mask': same cells, those outside the smaller window blank; "
+                                  "'finer': same cell count, smaller cells"),
+        "heading_marker": Option(False, is_bool,
+                                 "draw a small square in front of every agent in the RL grids "
+                                 "and the state, so headings show in every frame"),
+    }
+
+
 class EpisodeOver(RuntimeError):
     """Raised by ``step()`` when no agent is alive (the episode ended; call ``reset()``)."""
 
@@ -145,7 +220,7 @@ class ArenaEnv(ParallelEnv):
 
     Args:
         frame: ``"world"``, ``"ego"`` or ``"ego_forward"``: the frame of the grid observation
-            and of the controller.
+            and, unless the ``controller`` option says otherwise, of the controller.
         render_mode: ``None`` or ``"rgb_array"`` (a top-down image).
         preset: a named preset of options (see ``PRESETS``), applied before ``options``.
         grid_backend: ``"numba"`` (compiled, the default) or ``"numpy"`` (the reference) for
@@ -199,17 +274,27 @@ class ArenaEnv(ParallelEnv):
         self.preset = preset
         self.options = self.resolve_options(preset, options)
         self.metadata = dict(self.metadata, name=f"{self.NAME}_{frame}")
+        o = self.options
+        if frame == "world" and o.get("ego_extent", 1.0) != 1.0:
+            raise ValueError(f"option ego_extent={o['ego_extent']!r} applies to the ego frames, "
+                             f"not frame 'world'; allowed: 1.0 in the world frame")
+        #: ``"compass"`` or ``"turn"``: the option, or the frame's own controller
+        self.controller = o.get("controller") or ("compass" if frame == "world" else "turn")
         self._configure()
         self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
         self.agent_name_mapping = {a: i for i, a in enumerate(self.possible_agents)}
-        self.sensor = self._make_sensor(frame, self.RL_GRID, self.rl_cell_size, self.RL_CHANNELS)
+        self._ego_masks: dict[str, np.ndarray | None] = {}
+        self.sensor = self._rl_sensor(frame)
         self._frame_sensors = {frame: self.sensor}
         self.state_sensor = self._make_sensor(
             "world", self.RL_GRID, self.rl_cell_size,
             tuple(Channel("agent") if c.name == "self" else c for c in self.RL_CHANNELS
                   if c.name != "allies"))
-        obs_space = spaces.Box(0.0, 1.0, self.sensor.obs_shape, dtype=np.float32)
-        act_space = (spaces.MultiDiscrete([3, 3]) if frame == "world"
+        #: the channels of the RL observation: the sensor's, then the env's signal channels
+        self.channel_names = self.sensor.channel_names + self._signal_channel_names()
+        obs_space = spaces.Box(0.0, 1.0, (len(self.channel_names), *self.sensor.shape),
+                               dtype=np.float32)
+        act_space = (spaces.MultiDiscrete([3, 3]) if self.controller == "compass"
                      else spaces.Discrete(len(EGO_ACTIONS)))
         self._observation_spaces = {a: obs_space for a in self.possible_agents}
         self._action_spaces = {a: act_space for a in self.possible_agents}
@@ -269,6 +354,47 @@ class ArenaEnv(ParallelEnv):
         return GridSensor(frame, shape, cell_size, channels, self.KINDS,
                           backend=self.grid_backend)
 
+    def _rl_sensor(self, frame: str) -> GridSensor:
+        """The RL grid sensor of ``frame``, with the ego extent of the options (the mask of
+        ``ego_extent_mode="mask"`` goes to ``_ego_masks[frame]``)."""
+        extent = float(self.options.get("ego_extent", 1.0))
+        mode = self.options.get("ego_extent_mode", "mask")
+        cell = self.rl_cell_size
+        if frame != "world" and extent != 1.0 and mode == "finer":
+            cell = cell * extent
+        sensor = self._make_sensor(frame, self.RL_GRID, cell, self.RL_CHANNELS)
+        self._ego_masks[frame] = (sensor.window_mask(extent) if frame != "world"
+                                  and extent != 1.0 and mode == "mask" else None)
+        return sensor
+
+    def _signal_channel_names(self) -> tuple[str, ...]:
+        """Names of the channels an env appends to the sensor's (see :meth:`_signal_channels`)."""
+        return ()
+
+    def _signal_channels(self, grids: np.ndarray, observers) -> np.ndarray:
+        """The RL grids with the env's signal channels appended (none here).
+
+        Args:
+            grids: ``(len(observers), C, H, W)`` float32 from the RL sensor.
+            observers: the agent indices of the grids' rows.
+
+        Returns:
+            ``(len(observers), len(channel_names), H, W)`` float32.
+        """
+        return grids
+
+    def _rl_grids(self, frame: str, observers) -> np.ndarray:
+        """The RL observation grids of ``observers`` in ``frame``: the sensor's grids, with the
+        heading markers, the ego window and the env's signal channels."""
+        if frame not in self._frame_sensors:
+            self._frame_sensors[frame] = self._rl_sensor(frame)
+        grids = self._sense(self._frame_sensors[frame], observers,
+                            markers=self.options.get("heading_marker", False))
+        mask = self._ego_masks.get(frame)
+        if mask is not None:
+            grids *= mask
+        return self._signal_channels(grids, observers)
+
     def ground_truth_sensor(self, frame: str) -> GridSensor:
         """The perception ground-truth grid (:ref:`design notes <design-grid-sensors>`) in
         ``frame``.
@@ -297,8 +423,9 @@ class ArenaEnv(ParallelEnv):
         return self._observation_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Space:
-        """The action space of ``agent``: ``MultiDiscrete([3, 3])`` in the world frame,
-        ``Discrete(7)`` (see :data:`EGO_ACTIONS`) in the ego frames.
+        """The action space of ``agent``: ``MultiDiscrete([3, 3])`` for the ``compass``
+        controller (the world frame's), ``Discrete(7)`` (see :data:`EGO_ACTIONS`) for ``turn``
+        (the ego frames').
 
         Args:
             agent: one of ``possible_agents``.
@@ -409,12 +536,13 @@ class ArenaEnv(ParallelEnv):
             if not self._valid_action(action):
                 space = self._action_spaces[self.possible_agents[0]]
                 allowed = ("two integers [ns, ew] each in {0, 1, 2} (MultiDiscrete([3, 3]))"
-                           if self.frame == "world" else "an integer in 0..6 (Discrete(7))")
+                           if self.controller == "compass"
+                           else "an integer in 0..6 (Discrete(7))")
                 raise ValueError(f"action {action!r} for {agent} is outside the action space "
                                  f"{space}; allowed: {allowed}")
 
     def _valid_action(self, action) -> bool:
-        if self.frame == "world":
+        if self.controller == "compass":
             if type(action) is np.ndarray:
                 if action.shape != (2,) or action.dtype.kind not in "iu":
                     return False
@@ -433,7 +561,7 @@ class ArenaEnv(ParallelEnv):
         """Set the agent's commanded velocity and heading change for the next decision."""
         body, control = self._bodies[i], self._controls[i]
         speed = self.AGENT_SPEED
-        if self.frame == "world":
+        if self.controller == "compass":
             ns, ew = action.tolist() if type(action) is np.ndarray else action
             heading = _COMPASS[int(ns)][int(ew)]
             if heading is None:
@@ -541,13 +669,40 @@ class ArenaEnv(ParallelEnv):
         :meth:`_dynamic_footprints`."""
         return self._dynamic_footprints(agent_poses).packed()
 
-    def _sense(self, sensor: GridSensor, observers) -> np.ndarray:
-        """``sensor``'s grids of the current scene for the agent indices ``observers``."""
+    def _heading_markers(self, agent_poses: np.ndarray) -> np.ndarray:
+        """Packed boxes ``(live agents, 7)`` of the heading markers: a square of the agent
+        kind, tagged with its agent, just in front of each live agent (touching its front face
+        or, for a disc, its rim); its side is ``HEADING_MARKER_SIZE`` or one RL cell, whichever
+        is larger, so that it reaches cells the agent does not."""
+        live = np.flatnonzero(self._alive)
+        front = self.AGENT_SIZE / 2 if self.AGENT_SHAPE == "box" else self.AGENT_SIZE
+        side = max(HEADING_MARKER_SIZE, self.rl_cell_size)
+        reach = front + side / 2
+        p = agent_poses[live]
+        boxes = np.empty((live.size, 7))
+        boxes[:, 0] = p[:, 0] + reach * np.cos(p[:, 2])
+        boxes[:, 1] = p[:, 1] + reach * np.sin(p[:, 2])
+        boxes[:, 2] = p[:, 2]
+        boxes[:, 3:5] = side / 2
+        boxes[:, 5] = self.KINDS.index("agent")
+        boxes[:, 6] = live
+        return boxes
+
+    def _sense(self, sensor: GridSensor, observers, markers: bool = False) -> np.ndarray:
+        """``sensor``'s grids of the current scene for the agent indices ``observers``, with
+        the heading markers (``heading_marker``) when ``markers``."""
         poses = self.agent_poses()
         if sensor.backend == "numpy":
-            return sensor.observe(self._dynamic_footprints(poses), poses, observers=observers,
-                                  static=self._static)
+            moving = self._dynamic_footprints(poses)
+            if markers:
+                m = self._heading_markers(poses)
+                moving = Footprints.concat([moving, Footprints(
+                    self.KINDS, m[:, 0:2], m[:, 3:5], m[:, 2], m[:, 5].astype(np.int64),
+                    m[:, 6].astype(np.int64))])
+            return sensor.observe(moving, poses, observers=observers, static=self._static)
         boxes, discs = self._packed_footprints(poses)
+        if markers:
+            boxes = np.concatenate([boxes, self._heading_markers(poses)])
         return sensor.observe_packed(boxes, discs, poses, observers=observers,
                                      static=self._static)
 
@@ -555,7 +710,7 @@ class ArenaEnv(ParallelEnv):
         agents = self.agents if agents is None else agents
         if not agents:
             return {}
-        grids = self._sense(self.sensor, [self.agent_name_mapping[a] for a in agents])
+        grids = self._rl_grids(self.frame, [self.agent_name_mapping[a] for a in agents])
         return {a: grids[k] for k, a in enumerate(agents)}
 
     def observations(self) -> dict:
@@ -597,10 +752,7 @@ class ArenaEnv(ParallelEnv):
         frame = self.frame if frame is None else frame
         if frame not in FRAMES:
             raise ValueError(f"unknown frame {frame!r}; allowed: {list(FRAMES)}")
-        if frame not in self._frame_sensors:
-            self._frame_sensors[frame] = self._make_sensor(frame, self.RL_GRID,
-                                                           self.rl_cell_size, self.RL_CHANNELS)
-        return self._sense(self._frame_sensors[frame], [self.agent_name_mapping[agent]])[0]
+        return self._rl_grids(frame, [self.agent_name_mapping[agent]])[0]
 
     def state(self) -> np.ndarray:
         """The global state for a centralised critic: the world-frame grid of the RL channels
@@ -611,7 +763,8 @@ class ArenaEnv(ParallelEnv):
         """
         if self._world is None:
             raise EpisodeOver(f"state() called before reset() on {self.NAME}")
-        return self._sense(self.state_sensor, [0])[0]
+        return self._sense(self.state_sensor, [0],
+                           markers=self.options.get("heading_marker", False))[0]
 
     def ground_truth(self, frame: str = "world", reference_agent: int = 0) -> np.ndarray:
         """The perception target (classes x 64 x 64, or 64 x 128) in ``frame``; ego frames are
@@ -662,8 +815,8 @@ class ArenaEnv(ParallelEnv):
     # -- helpers for heuristics -------------------------------------------------------------
     def action_toward(self, agent: str, direction) -> Any:
         """The action that moves ``agent`` along world ``direction`` (a 2-vector; zero = stop)
-        under this env's controller: the nearest compass heading for world agents, turn then
-        go forward for ego agents.
+        under this env's controller: the nearest compass heading for ``compass``, turn then
+        go forward for ``turn``.
 
         Args:
             agent: one of ``possible_agents``.
@@ -673,7 +826,7 @@ class ArenaEnv(ParallelEnv):
             An action of ``action_space(agent)``.
         """
         dx, dy = float(direction[0]), float(direction[1])
-        if self.frame == "world":
+        if self.controller == "compass":
             if dx * dx + dy * dy < 1e-12:
                 return np.array([0, 0], dtype=np.int64)
             octant = int(round(math.atan2(dy, dx) / (math.pi / 4))) % 8

@@ -6,7 +6,8 @@ Agents               3 (``agent_0`` .. ``agent_2``), 1 x 1 boxes; agents leave t
                      they are removed (sacrifice, portal)
 Action space         ``world``: ``MultiDiscrete([3, 3])``; ``ego``, ``ego_forward``: ``Discrete(7)``
 Observation          ``Box(0, 1, (7, 32, 32), float32)``: self, allies, door, portal, key, dragon,
-                     wall (walls and pillars 1, tombstones 0.5); cells of 0.8
+                     wall (walls and pillars 1, tombstones 0.5); cells of 0.8; with
+                     ``key_signal="channel"`` ``(8, 32, 32)``, has_key last
 State                ``Box(0, 1, (6, 32, 32), float32)``: agent, door, portal, key, dragon, wall
                      (world frame)
 Ground truth         dragon, key, agent at 64 x 64 cells of 0.4 (:ref:`design notes <design-grid-sensors>`)
@@ -25,7 +26,9 @@ turned by a random multiple of 90 degrees each reset, so the door is on a random
   dragon was.
 * An agent that touches the key carries it. The key's footprint then follows its carrier, so the
   key channel shows who carries it (the authors' has-key flag, drawn into the grid), and so
-  does the ground truth.
+  does the ground truth. With ``key_signal="channel"`` the RL grids show the key only while it
+  lies on the floor, and an eighth channel, ``has_key``, is all ones while the observing agent
+  carries the key and all zeros otherwise (see **Channels**).
 * An agent that touches the portal is removed.
 
 **Rewards.** +1 group reward when the key carrier touches the door. Nothing else is rewarded
@@ -55,6 +58,15 @@ seven. Pillars
 and tombstones block like walls, so they share the wall channel; tombstones are drawn at 0.5,
 which tells where an ally fell without an eighth channel.
 
+**The has-key signal** (option ``key_signal``). ``"drawn"`` (the default) draws the carried key
+at its carrier: in the ego frames "I carry the key" is then always the key at the grid's centre,
+while a world-frame agent must match the key to its own footprint, so the frames are not given
+the same information. ``"channel"`` gives every frame the same signal: the key channel shows
+the key only on the floor, and the appended ``has_key`` channel is constant over the grid (1
+while this agent carries the key, else 0), so a probe that reads the channel's maximum is
+exact in every frame. The state (world frame, for the critic) and the ground truth still draw
+the carried key at its carrier in both settings.
+
 **Spawn.** The agents start uniformly in the central 12.5 x 12.5 square at random headings, each
 with the 5 x 5 box around it clear (:ref:`design notes <design-dungeon-escape>`) of the pillars, the
 dragon's start
@@ -80,7 +92,7 @@ import numpy as np
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import (CT_AGENT, CT_DOOR, CT_DRAGON, CT_KEY, CT_OBSTACLE, CT_PORTAL,
                          PHYSICS_DT, SUBSTEPS, rotated_box, rotation, square_walls)
-from .base import ArenaEnv, Option, camera_options, float_in, int_in, is_bool
+from .base import ArenaEnv, Option, camera_options, float_in, frame_options, int_in, is_bool
 
 ARENA_SIZE = 25.0  # side of the square arena, as Push Block (design notes: Dungeon Escape)
 WALL_THICKNESS = 1.0  # design: as Push Block
@@ -127,6 +139,14 @@ def _speed_range(x):
     return None
 
 
+#: the ways the RL grids can show who carries the key (option ``key_signal``)
+KEY_SIGNALS = ("drawn", "channel")
+
+
+def _key_signal(x):
+    return None if isinstance(x, str) and x in KEY_SIGNALS else f"one of {list(KEY_SIGNALS)}"
+
+
 OPTIONS = {
     # At least two: the one who sacrifices never escapes.
     "n_agents": Option(3, int_in(2, 6), "number of agents"),
@@ -137,8 +157,14 @@ OPTIONS = {
                       "weight of the potential-based progress reward (0: the paper's)"),
     "rotate_arena": Option(True, is_bool, "turn the layout by a random multiple of 90 degrees "
                                           "at each reset"),
+    "key_signal": Option("drawn", _key_signal,
+                         "'drawn': the carried key is drawn at its carrier; 'channel': the key "
+                         "channel shows it only on the floor and an eighth channel, has_key, is "
+                         "all ones while the observer carries it (the same in every frame)"),
     # two cameras per agent, yawed left and right (design notes: Cameras)
     **camera_options((33.0, -33.0)),
+    # controller, ego extent and heading markers (hevbook.envs.base.frame_options)
+    **frame_options(),
 }
 
 #: Named presets: easier versions of the same task for the training chapters.
@@ -179,6 +205,8 @@ class DungeonEscapeEnv(ArenaEnv):
         self.max_steps = o["max_steps"]
         self.time_penalty_per_step = 0.0
         self.shaping = float(o["shaping"])
+        self._key_channel = o["key_signal"] == "channel"
+        self._hide_carried_key = False  # set while the RL grids of key_signal="channel" draw
         self.rl_cell_size = ARENA_SIZE * GRID_MARGIN / RL_CELLS
         self.gt_cell_size = ARENA_SIZE * GRID_MARGIN / GT_CELLS
 
@@ -263,6 +291,29 @@ class DungeonEscapeEnv(ArenaEnv):
     def _moving_bodies(self):
         return [] if self._dragon is None else [self._dragon]
 
+    def _signal_channel_names(self):
+        return ("has_key",) if self._key_channel else ()
+
+    def _signal_channels(self, grids, observers):
+        """With ``key_signal="channel"``, the ``has_key`` channel appended: all ones in the
+        grid of the key's carrier, zeros in every other."""
+        if not self._key_channel:
+            return grids
+        n, _, H, W = grids.shape
+        out = np.zeros((n, grids.shape[1] + 1, H, W), dtype=np.float32)
+        out[:, :-1] = grids
+        if self._key_carrier is not None:
+            out[np.asarray(observers) == self._key_carrier, -1] = 1.0
+        return out
+
+    def _rl_grids(self, frame, observers):
+        """The RL grids; with ``key_signal="channel"`` the carried key is left out of them."""
+        self._hide_carried_key = self._key_channel
+        try:
+            return super()._rl_grids(frame, observers)
+        finally:
+            self._hide_carried_key = False
+
     def _packed_footprints(self, agent_poses):
         """The agents', the dragon's and the key's boxes, rows in the order of the pose read
         (agents, then the dragon), then the key: only their poses are written each step."""
@@ -290,6 +341,8 @@ class DungeonEscapeEnv(ArenaEnv):
             boxes[n_live, 0:2] = read[n_live, 0:2]  # the dragon's footprint never turns
         if self._key_carrier is not None:
             boxes[-1, 0:3] = agent_poses[self._key_carrier]
+            if self._hide_carried_key:
+                return boxes[:-1], _NO_DISCS
         return boxes, _NO_DISCS
 
     def _dynamic_footprints(self, agent_poses):
@@ -299,7 +352,7 @@ class DungeonEscapeEnv(ArenaEnv):
             self._read_poses()
             x, y = self._moving_poses[0, :2]
             extra.append((x, y, DRAGON_SIZE / 2, 0.0, self._DRAGON_KIND))
-        if self._key_carrier is not None:
+        if self._key_carrier is not None and not self._hide_carried_key:
             x, y, heading = agent_poses[self._key_carrier]
             extra.append((x, y, KEY_SIZE / 2, heading, self._KEY_KIND))
         elif self._key_position is not None:

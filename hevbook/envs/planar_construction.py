@@ -91,9 +91,15 @@ difference between compared agents, but :meth:`PlanarConstructionEnv.agent_vecto
 ``max_steps``           1000     decisions before truncation
 ``randomize_colors``    False    new wall and floor colours at every step
 ``color_hues``          None     ``(lo, hi)``: random colours only of hues in ``[lo, hi)`` degrees
+``controller``          None     ``"compass"`` or ``"turn"``; None: the frame's own
+                                 (:func:`~hevbook.envs.base.frame_options`)
+``ego_extent``          1.0      side of the ego grids as a fraction of the world grid's
+``ego_extent_mode``     "mask"   ``"mask"`` (same cells, blank outside) or ``"finer"``
+``heading_marker``      False    a square in front of every agent in the RL grids and state
 ======================  =======  =============================================================
 
-Presets: ``small``, ``book`` (``small`` with ``shaping=0.5``) and the stages of the
+Presets: ``small``, ``book`` (``small`` with ``shaping=0.5``), ``few_pucks`` (``book`` with one
+or two pucks and 500 decisions: episodes that trained teams can finish) and the stages of the
 curriculum, ``stage0`` .. ``stage3`` (see :data:`PRESETS` and :func:`curriculum`).
 
 Version history: v0 (hevbook 0.1.0).
@@ -108,7 +114,7 @@ import numpy as np
 
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import CT_PUCK, SUBSTEPS
-from .base import ArenaEnv, Option, camera_options, float_in, int_in, is_bool
+from .base import ArenaEnv, Option, camera_options, float_in, frame_options, int_in, is_bool
 
 ARENA_LENGTH = 70.0  # east-west, overall (design notes: Planar Construction)
 ARENA_WIDTH = 40.0  # north-south (design notes: Planar Construction)
@@ -309,6 +315,8 @@ OPTIONS = {
                          "None, or (lo, hi): random colours only of hues in [lo, hi) degrees"),
     # one forward camera per agent (design notes: Cameras)
     **camera_options((0.0,)),
+    # controller, ego extent and heading markers (hevbook.envs.base.frame_options)
+    **frame_options(),
 }
 
 #: Named presets: smaller versions of the same task for the training chapters.
@@ -324,6 +332,13 @@ PRESETS = {
     # meet a puck.)
     "book": {"min_pucks": 2, "max_pucks": 4, "distance_threshold": 8.0, "max_steps": 300,
              "shaping": 0.5},
+    # ``book`` with episodes a trained team can finish, so that episode length compares the
+    # frames (issue 21): one or two pucks (two or three target points) and 500 decisions. No
+    # team trained on ``book`` finished one of 1,500 evaluation episodes; here the scripted team
+    # places every puck of seeds 0-19 in 115 decisions on average (world frame) and a random
+    # team none in 500.
+    "few_pucks": {"min_pucks": 1, "max_pucks": 2, "distance_threshold": 8.0, "max_steps": 500,
+                  "shaping": 0.5},
     **{f"stage{k}": curriculum(k) for k in range(len(CURRICULUM))},
 }
 

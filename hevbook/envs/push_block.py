@@ -29,7 +29,9 @@ episode of doing nothing scores -0.5. Every agent's reward is the group reward.
 after ``max_steps`` decisions (1,000 = 5,000 physics steps, the stock limit).
 
 **Options** (``make_env`` keywords; defaults are the paper's): see :data:`OPTIONS`.
-Presets: ``small`` and ``book``: see :data:`PRESETS`.
+Presets: ``small``, ``book`` and its curriculum stages ``book_gap1`` and ``book_gap2.5``,
+``tiny``, and ``coop`` (3 agents, a size-2 and a size-1 block: a task that needs two agents to
+push together): see :data:`PRESETS`.
 
 Version history: v0 (hevbook 0.1.0).
 """
@@ -42,7 +44,7 @@ import numpy as np
 
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import CT_BLOCK, CT_GOAL, SUBSTEPS, rotated_box, rotation, square_walls
-from .base import ArenaEnv, Option, camera_options, float_in, int_in, is_bool
+from .base import ArenaEnv, Option, camera_options, float_in, frame_options, int_in, is_bool
 
 ARENA_SIZE = 25.0  # side of the square arena (design notes: Cooperative Push Block)
 GOAL_DEPTH = 4.3  # depth of the goal strip along one wall
@@ -92,6 +94,8 @@ OPTIONS = {
                              "curricula"),
     # two cameras per agent, yawed left and right (design notes: Cameras)
     **camera_options((33.0, -33.0)),
+    # controller, ego extent and heading markers (hevbook.envs.base.frame_options)
+    **frame_options(),
 }
 
 #: Named presets: smaller versions of the same task for the training chapters.
@@ -113,6 +117,13 @@ PRESETS = {
     # minute: a 12 x 12 arena, 2 agents, one size-1 block at most 1 from the goal, 50 decisions.
     "tiny": {"arena_size": 12.0, "goal_depth": 3.0, "n_agents": 2, "block_counts": (1, 0, 0),
              "max_steps": 50, "block_goal_gap": 1.0},
+    # A task that needs cooperation, for Table 3 (issue 21): 3 agents, a size-2 block (two of
+    # them must push it together) and a size-1 block, both at most 2.5 from the goal, in a
+    # 15 x 15 arena (the smallest that fits five objects' spawn clearances), 150 decisions.
+    # The scripted team finishes it (arena fixed, seeds 0-29): world frame 30 of 30 in 60.5
+    # decisions on average, ego 28 of 30 in 97.2.
+    "coop": {"arena_size": 15.0, "goal_depth": 3.0, "n_agents": 3, "block_counts": (1, 1, 0),
+             "max_steps": 150, "block_goal_gap": 2.5},
 }
 
 
@@ -320,7 +331,7 @@ class PushBlockHeuristic:
         self._last_step = None
 
     def _new_episode(self, env):
-        ego = env.frame != "world"
+        ego = env.controller == "turn"  # turning agents stand still while they turn
         self._stuck_steps, self._wiggle_steps = self.STUCK_STEPS[ego], self.WIGGLE_STEPS[ego]
         self._patience, self._set_aside_steps = self.PATIENCE[ego], self.SET_ASIDE[ego]
         self._set_aside: dict[int, int] = {}  # block body id -> step until which it is skipped

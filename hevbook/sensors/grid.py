@@ -530,6 +530,37 @@ class GridSensor:
         inside = (row >= 0) & (row < H) & (col >= 0) & (col < W)
         return row.clip(0, H - 1), col.clip(0, W - 1), inside
 
+    def window_mask(self, fraction: float) -> np.ndarray:
+        """The cells of this grid that a grid of the same frame and cell size, ``fraction`` of
+        its rows and columns, would cover: 1 inside that window, 0 outside.
+
+        The window has ``round(fraction * H)`` rows and ``round(fraction * W)`` columns and
+        sits where the smaller grid would: centred in the ``world`` and ``ego`` frames; in
+        ``ego_forward`` shifted so that the agent sits at the same place relative to the
+        window (its forward offset shrinks by ``fraction`` too), rounded to whole cells.
+
+        Args:
+            fraction: a number in ``(0, 1]``.
+
+        Returns:
+            ``(H, W)`` float32 of 0 and 1.
+
+        Raises:
+            ValueError: for a fraction outside ``(0, 1]``.
+        """
+        if isinstance(fraction, bool) or not isinstance(fraction, (int, float, np.integer,
+                                                                   np.floating)) \
+                or not 0.0 < float(fraction) <= 1.0:
+            raise ValueError(f"window fraction must be a number in (0, 1], got {fraction!r}")
+        H, W = self.shape
+        h, w = max(1, round(fraction * H)), max(1, round(fraction * W))
+        behind = self.forward_offset / self.cell_size * (1.0 - h / H)  # rows the agent is moved
+        r0 = min(max(int(round((H - h) / 2 + behind)), 0), H - h)
+        c0 = (W - w) // 2
+        mask = np.zeros((H, W), dtype=np.float32)
+        mask[r0:r0 + h, c0:c0 + w] = 1.0
+        return mask
+
     def observe(self, footprints: Footprints, agent_poses: np.ndarray, observers=None,
                 static: Footprints | None = None) -> np.ndarray:
         """The grids of the observing agents.
