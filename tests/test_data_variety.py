@@ -267,3 +267,24 @@ def test_a_flipped_sample_trains(visible_dataset, tmp_path):
                                    model=HEVCVTConfig(**TINY))
     result = train_perception(config, progress=False, log=lambda *_: None)
     assert result["complete"] and np.isfinite(result["history"]["loss"][-1][1])
+
+
+def test_a_run_saved_before_the_new_options_still_resumes(visible_dataset, tmp_path):
+    from hevbook.perception import HEVCVTConfig, PerceptionTrainConfig, train_perception
+    config = PerceptionTrainConfig(data=visible_dataset.path, out=str(tmp_path / "run"), steps=2,
+                                   batch_size=2, val_fraction=0.5, device="cpu",
+                                   model=HEVCVTConfig(**TINY))
+    train_perception(config, progress=False, stop_after=1, log=lambda *_: None)
+    path = tmp_path / "run" / "config.json"
+    saved = json.loads(path.read_text())
+    for key in ("loss_cells", "sampler", "flip_east_west"):  # as a run of the older code saved it
+        del saved["train"][key]
+    path.write_text(json.dumps(saved))
+    assert train_perception(config, resume=True, progress=False, log=lambda *_: None)["complete"]
+    changed = PerceptionTrainConfig(**{**config.to_dict(), "loss_cells": "visible"})
+    with pytest.raises(ValueError, match="loss_cells"):
+        train_perception(changed, resume=True, progress=False, log=lambda *_: None)
+    for bad, match in (({"loss_cells": "seen"}, "loss_cells"), ({"sampler": "random"}, "sampler"),
+                       ({"flip_east_west": 1.0}, "flip_east_west")):
+        with pytest.raises(ValueError, match=match):
+            PerceptionTrainConfig(data="x", **bad)
