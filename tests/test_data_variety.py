@@ -63,6 +63,36 @@ def test_a_camera_looking_east_sees_east_and_not_west():
         visible_cells(centers[..., 0], [[0.0, 0.0, 0.0]], [True], rig)
 
 
+def test_objects_hide_the_floor_behind_them_but_not_themselves():
+    from hevbook.sensors.grid import Footprints
+    rig = CameraRig(PinholeCamera(120, 56, 66.0), [0.0], height=1.35)
+    centers = _grid()
+    pose = [[0.0, 0.0, 0.0]]
+    open_view = visible_cells(centers, pose, [True], rig)
+    # a 0.75-high block on [7, 8] x [0, 1]; the camera's own agent, a disc round it, hides nothing
+    scene = Footprints.build(("block", "agent", "goal"),
+                             boxes=[("block", (7.5, 0.5), (1.0, 1.0), 0.0),
+                                    ("goal", (10.5, 0.5), (1.0, 1.0), 0.0)],
+                             discs=[("agent", (0.0, 0.0), 0.6, 0)])
+    heights = {"block": 0.75, "agent": 1.0, "goal": 0.0}
+    seen = visible_cells(centers, pose, [True], rig, occluders=scene, heights=heights)
+    assert open_view[_cell(centers, 10.5, 0.5)] and not seen[_cell(centers, 10.5, 0.5)]
+    assert seen[_cell(centers, 7.5, 0.5)]                  # the block's own cell: it is seen
+    assert seen[_cell(centers, 5.5, 0.5)]                  # in front of it
+    assert seen[_cell(centers, 10.5, -3.5)]                # beside its shadow
+    assert not (seen & ~open_view).any()                   # occlusion only removes cells
+    # a 0.75 block hides the floor up to where the ray clears its near top edge: 1.35 * 7 / 0.6
+    shadow_end = 1.35 * 7.0 / (1.35 - 0.75)
+    assert shadow_end > 11.5 and not seen[_cell(centers, 11.5, 0.5)]
+    # another agent's disc, 1 m high, hides what is behind it; a flat goal hides nothing
+    other = Footprints.build(("agent",), discs=[("agent", (6.0, -2.0), 0.5, 1)])
+    both = visible_cells(centers, [[0.0, 0.0, 0.0], [6.0, -2.0, np.pi]], [True, False], rig,
+                         occluders=other, heights={"agent": 1.0})
+    assert not both[_cell(centers, 10.5, -3.5)] and open_view[_cell(centers, 10.5, -3.5)]
+    with pytest.raises(ValueError, match="heights"):
+        visible_cells(centers, pose, [True], rig, occluders=scene)
+
+
 def test_recorded_visibility_matches_the_frustums_of_the_true_poses(tmp_path):
     manifest = _record(tmp_path / "d", episodes=2, max_steps=4, seed=3, visibility=True)
     assert manifest["schema_version"] == SCHEMA_VERSION == 2
@@ -165,6 +195,12 @@ def test_dungeon_escape_records_with_the_arena_fixed(tmp_path):
         env.reset(seed=seed)
         assert env.quarter_turns == 0
     assert open_dataset(tmp_path / "d").has_visibility
+    occluded = record_dataset("dungeon_escape", 1, str(tmp_path / "o"), seed=4, image_size=SIZE,
+                              episode_steps=2, env_options={"rotate_arena": False},
+                              visibility=True, visibility_occlusion=True, progress=False)
+    assert occluded["visibility"] == {"max_range": None, "occlusion": True}
+    a, b = open_dataset(tmp_path / "d")[0]["visible"], open_dataset(tmp_path / "o")[0]["visible"]
+    assert (b <= a).all() and b.sum() < a.sum()  # the dungeon's walls hide some of the floor
 
 
 # -- shuffling across the whole dataset ----------------------------------------------------------------

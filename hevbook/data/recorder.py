@@ -13,7 +13,8 @@ For scenes that vary, record many short episodes: ``episode_steps`` stops each e
 recording after that many decisions without touching the env (its ``max_steps``, and with it
 the time penalty per decision, stay as they are), and every reset draws a fresh layout from its
 seed. ``visibility=True`` also stores, per sample and frame, which map cells lie inside a live
-camera's frustum (:mod:`hevbook.data.visibility`).
+camera's frustum (:mod:`hevbook.data.visibility`), with ``visibility_occlusion=True`` only those
+with a clear line of sight.
 """
 
 from __future__ import annotations
@@ -211,8 +212,10 @@ def _record_episode(env, manifest, episode, episode_seed, policy, rig, make_rend
         rows["agent_poses"].append(poses)
         for f, sensor in sensors.items():
             centers = sensor.cell_centers(sensor.poses(poses[reference])[0])
-            rows[f"visible_{f}"].append(visible_cells(centers, poses, alive, rig,
-                                                      visibility["max_range"]))
+            rows[f"visible_{f}"].append(visible_cells(
+                centers, poses, alive, rig, visibility["max_range"],
+                occluders=env.footprints() if visibility["occlusion"] else None,
+                heights=getattr(env, "KIND_HEIGHTS", {})))
         obs, *_ = env.step(team(env, obs))
     n = len(rows["images"])
     return {
@@ -306,7 +309,8 @@ def record_dataset(env_name: str, episodes: int, out: str, policy="heuristic", s
                    frame: str = "world", progress: bool = True,
                    rig_factory: Callable | None = None, renderer_factory: Callable | None = None,
                    compresslevel: int = 6, episode_steps: int | None = None,
-                   visibility: bool = False, visibility_range: float | None = None) -> dict:
+                   visibility: bool = False, visibility_range: float | None = None,
+                   visibility_occlusion: bool = False) -> dict:
     """Record a perception dataset of ``episodes`` episodes into directory ``out``.
 
     Args:
@@ -336,9 +340,11 @@ def record_dataset(env_name: str, episodes: int, out: str, policy="heuristic", s
             with layouts drawn afresh at every reset); ``None``: every decision. The env's own
             options, ``max_steps`` among them, are not changed.
         visibility: also store each sample's per-cell visibility masks, one per frame
-            (:func:`hevbook.data.visibility.visible_cells`, no occlusion).
+            (:func:`hevbook.data.visibility.visible_cells`; no occlusion unless asked).
         visibility_range: with ``visibility``, the farthest floor distance from a camera that
             counts as seen, in metres; ``None``: no limit.
+        visibility_occlusion: with ``visibility``, a cell also needs a clear line of sight past
+            the scene's walls and objects (their footprints as prisms of ``env.KIND_HEIGHTS``).
 
     Returns:
         The manifest (as written to ``out/manifest.json``).
@@ -364,9 +370,12 @@ def record_dataset(env_name: str, episodes: int, out: str, policy="heuristic", s
             visibility_range, (int, float)) or not visibility_range > 0):
         raise ValueError(f"visibility_range must be a positive number of metres or None, got "
                          f"{visibility_range!r}")
-    if visibility_range is not None and not visibility:
-        raise ValueError("visibility_range is given but visibility is False; pass "
-                         "visibility=True to record the masks")
+    if not isinstance(visibility_occlusion, bool):
+        raise ValueError(f"visibility_occlusion must be True or False, got "
+                         f"{visibility_occlusion!r}")
+    if (visibility_range is not None or visibility_occlusion) and not visibility:
+        raise ValueError("visibility_range or visibility_occlusion is given but visibility is "
+                         "False; pass visibility=True to record the masks")
     out = os.fspath(out)
     env = make_env(env_name, frame=frame, **(env_options or {}))
     size = tuple(int(v) for v in (image_size or get_profile().image_size))
@@ -375,7 +384,7 @@ def record_dataset(env_name: str, episodes: int, out: str, policy="heuristic", s
     fresh = _describe(env, env_name, frame, policy, seed, samples_per_shard, episodes, rig,
                       size, None if episode_steps is None else int(episode_steps),
                       {"max_range": None if visibility_range is None else float(visibility_range),
-                       "occlusion": False} if visibility else None)
+                       "occlusion": visibility_occlusion} if visibility else None)
     manifest = _prepare_directory(out, resume, fresh)
     start = manifest["episodes_recorded"]
 
