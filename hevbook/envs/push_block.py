@@ -120,8 +120,9 @@ PRESETS = {
     # A task that needs cooperation, for Table 3 (issue 21): 3 agents, a size-2 block (two of
     # them must push it together) and a size-1 block, both at most 2.5 from the goal, in a
     # 15 x 15 arena (the smallest that fits five objects' spawn clearances), 150 decisions.
-    # The scripted team finishes it (arena fixed, seeds 0-29): world frame 30 of 30 in 60.5
-    # decisions on average, ego 28 of 30 in 97.2.
+    # The scripted team finishes it (arena fixed, seeds 0-29): 30 of 30 in 60.5 decisions on
+    # average with the compass controller, 28 of 30 in 97.2 with the turning one, whatever
+    # the frame; a random team delivered no block in 30 episodes.
     "coop": {"arena_size": 15.0, "goal_depth": 3.0, "n_agents": 3, "block_counts": (1, 1, 0),
              "max_steps": 150, "block_goal_gap": 2.5},
 }
