@@ -180,7 +180,8 @@ def frame_options() -> dict[str, Option]:
       cells (size and count: the same network, the same resolution) and blanks every cell
       outside the smaller grid's window (:meth:`~hevbook.sensors.grid.GridSensor.window_mask`),
       so only the area seen changes; ``"finer"`` keeps the cell count and shrinks the cells, so
-      the agent sees less but in more detail. The world frame refuses an extent below 1.
+      the agent sees less but in more detail. The world frame refuses an extent below 1; the
+      state and the ground truth keep their full extent.
     * ``heading_marker``: draw a square (``HEADING_MARKER_SIZE`` or one RL cell a side,
       whichever is larger) of each agent's own kind just in front of it in the RL grids and
       the state (not in the ground truth), so that an agent's heading can be read in every
