@@ -45,7 +45,7 @@ def test_a_camera_looking_east_sees_east_and_not_west():
     assert seen[_cell(centers, 8.5, 0.5)] and seen[_cell(centers, 11.5, 0.5)]
     assert not seen[_cell(centers, -8.5, 0.5)]          # behind it
     assert not seen[_cell(centers, 2.5, 0.5)]           # nearer than the image's bottom row (4.4 m)
-    assert not seen[_cell(centers, 6.5, 6.5)]           # 45 degrees left, outside the 33-degree half fov
+    assert not seen[_cell(centers, 6.5, 6.5)]           # 45 degrees left: outside the half fov
     assert not seen[:, centers[0, :, 0] < 0].any()      # nothing west of the camera
     # the near edge is where the bottom image row meets the floor: 1.35 f / (H/2 - 0.5 ... + 0.5)
     f = rig.camera.fy
@@ -203,7 +203,7 @@ def test_dungeon_escape_records_with_the_arena_fixed(tmp_path):
     assert (b <= a).all() and b.sum() < a.sum()  # the dungeon's walls hide some of the floor
 
 
-# -- shuffling across the whole dataset ----------------------------------------------------------------
+# -- shuffling across the whole dataset --------------------------------------------------------
 
 def test_dataset_shuffle_sampler_mixes_every_shard(tmp_path):
     _record(tmp_path / "d", episodes=6, max_steps=4, seed=0, samples_per_shard=4)

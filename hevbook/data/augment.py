@@ -1,7 +1,8 @@
 """The east-west flip of a perception sample: the scene seen in a mirror.
 
-Mirroring the world east-west (``x -> -x`` about the map's centre, the arena's, at ``x = 0`` in every env; an agent's heading
-``h -> pi - h``) mirrors every agent's body frame left-right (``y -> -y``). So, exactly:
+Mirroring the world east-west (``x -> -x`` about the map's centre, the arena's, at ``x = 0`` in
+every env; an agent's heading ``h -> pi - h``) mirrors every agent's body frame left-right
+(``y -> -y``). So, exactly:
 
 * each camera image is flipped horizontally (pixel column ``u -> W - 1 - u``);
 * a camera yawed ``+a`` from its agent's heading becomes one yawed ``-a``: the flipped image of

@@ -55,10 +55,11 @@ member                   shape                 dtype      meaning
 ``step``                 ``N``                 int64      decision index in the episode
 ``env``                  ``()``                str        env name
 ``schema_version``       ``()``                int64      the manifest's ``schema_version``
-``visible_world``        ``N, h, w``           bool       cells inside a live camera's frustum, in
-``visible_ego``                                           each frame (:mod:`hevbook.data.visibility`);
-``visible_ego_forward``                                   only where the manifest's ``visibility``
-                                                          is set (version 2)
+``visible_world``        ``N, h, w``           bool       cells inside a live camera's frustum
+``visible_ego``          ``N, h, w``           bool       in each frame (see
+``visible_ego_forward``  ``N, h, w``           bool       :mod:`hevbook.data.visibility`); only
+                                                          where the manifest's ``visibility`` is
+                                                          set (version 2)
 =======================  ====================  =========  ========================================
 
 The ground truth is occupancy (a cell is set when any part of a footprint covers it), so it is

@@ -593,7 +593,7 @@ def count_parameters(config: HEVCVTConfig) -> int:
     return HEVCVT(config).parameter_count()
 
 
-__all__ = ["LOSS_CELLS", "RESUMABLE_CHANGES", "SAMPLERS", "PerceptionTrainConfig", "build_model", "collate",
-           "count_parameters", "evaluate", "load_model", "model_probabilities",
+__all__ = ["LOSS_CELLS", "RESUMABLE_CHANGES", "SAMPLERS", "PerceptionTrainConfig", "build_model",
+           "collate", "count_parameters", "evaluate", "load_model", "model_probabilities",
            "train_perception"]
 
