@@ -110,6 +110,9 @@ def _chapters_from_log(log_dir: Path, notebooks: Path) -> list[dict]:
     if not cells_dir.is_dir():
         raise SystemExit(f"error: {log_dir} holds no cells/ directory; allowed: a LOGDIR written "
                          f"by `cell_times.py hook LOGDIR` and a build run with its IPYTHONDIR")
+    if not notebooks.is_dir():
+        raise SystemExit(f"error: --notebooks {notebooks} is not a directory; allowed: the "
+                         f"directory of the chapters' notebooks (book)")
     sources = {nb: _code_sources(nb) for nb in sorted(notebooks.rglob("*.ipynb"))
                if ".ipynb_checkpoints" not in nb.parts}
     chapters = []
@@ -119,7 +122,8 @@ def _chapters_from_log(log_dir: Path, notebooks: Path) -> list[dict]:
         # the notebook whose code cells begin with the ones this kernel ran (all of them when the
         # chapter finished; fewer when a cell failed and stopped it)
         matches = [nb for nb, src in sources.items() if ran and src[:len(ran)] == ran]
-        name = matches[0].name if len(matches) == 1 else f"kernel {record['pid']} (unmatched)"
+        names = {nb.name for nb in matches}  # a chapter and its executed copy count as one
+        name = names.pop() if len(names) == 1 else f"kernel {record['pid']} (unmatched)"
         chapters.append({"name": name, "complete": bool(matches) and len(ran) == len(
             sources[matches[0]]) and all(c["ok"] for c in record["cells"]),
             "cells": [{"index": i, "seconds": c["seconds"], "start": c["start"],
