@@ -156,3 +156,21 @@ def test_public_api_is_documented():
 def test_documented_module_imports(modname):
     """The API reference imports every documented module: each must import on its own."""
     importlib.import_module(modname)
+
+
+def test_the_api_index_lists_every_module_of_each_page():
+    """book/api/index.md's table names, for each page, the modules that page documents."""
+    index = (API_PAGES / "index.md").read_text()
+    problems = []
+    for page in sorted(API_PAGES.glob("*.md")):
+        if page.name == "index.md":
+            continue
+        row = re.search(r"^\| \{doc\}`%s` \|([^|]*)\|" % page.stem, index, re.MULTILINE)
+        if row is None:
+            problems.append(f"{page.name}: no row in index.md")
+            continue
+        listed = set(re.findall(r"`([\w.]+)`", row.group(1)))
+        shown = set(re.findall(r"^\.\. automodule:: (\S+)", page.read_text(), re.MULTILINE))
+        if shown - listed:
+            problems.append(f"{page.name}: index.md's row leaves out {sorted(shown - listed)}")
+    assert not problems, "\n".join(problems)
