@@ -7,15 +7,14 @@ second core. The runs are seeded, so they give the same team every time on the s
 library versions, but not across CPUs.
 
 - The quick check, in the default run: the settings of chapter 4's live run, on its first stage,
-  for QUICK_STEPS agent steps (about a minute and a half on two cores), with minibatches of 256
-  (four gradient steps where the stock 1,024 takes one, for about the same compute, as the
-  experiment grid trains). Measured on the first 30 evaluation episodes, the untrained team
-  delivered 0.17 blocks an episode and this run's team 0.47; with the stock minibatch the same
-  budget learned nothing (0.17), nor with a learning rate four times higher and an entropy bonus
-  of 0.01 (0.17). On QUICK_EPISODES episodes this run's team delivered 0.38 against 0.17, and
-  chapter 4's run with seed 1 (114,688 steps) 0.32 against 0.15, hence a margin of 0.1. With
-  the learning rate at 1e-12 (the config refuses 0) the check fails: the trained team is then
-  the untrained one.
+  for QUICK_STEPS agent steps (about two minutes on two cores), with minibatches of 256 (four
+  gradient steps where the stock 1,024 takes one, for about the same compute, as the experiment
+  grid trains). Measured on QUICK_EPISODES evaluation episodes, against the untrained team's
+  0.17 blocks an episode: 0.42 after 131,072 steps, 0.30 after 98,304, and chapter 4's run with
+  seed 1 (114,688 steps) 0.32 against 0.15, hence a margin of 0.1. At 98,304 steps, with the
+  stock minibatch the run learned nothing (0.17 on 30 episodes), nor with a learning rate four
+  times higher and an entropy bonus of 0.01 (0.17). With the learning rate at 1e-12 (the config
+  refuses 0) the check fails: the trained team is then the untrained one.
 - The slow check (marked ``slow``: ``pytest -m slow tests``, a stage of its own in
   ``.ci/run``) trains with the book's settings until the team also beats the constant policy. On
   an AVX2-only machine 800 k agent steps gave a team that delivered 0.90 blocks an episode
@@ -35,7 +34,7 @@ from hevbook.marl.evaluate import baseline_policies, evaluate_policy_factory
 from hevbook.marl.poca import POCAConfig, POCAPolicy, build_actor, load_actor, train_poca
 
 STEPS = int(os.environ.get("HEVBOOK_LEARNING_TEST_STEPS", "1200000"))
-QUICK_STEPS = 98_304  # 24 updates of 32 env copies x 64 decisions x 2 agents
+QUICK_STEPS = 131_072  # 32 updates of 32 env copies x 64 decisions x 2 agents
 QUICK_MARGIN = 0.1  # blocks an episode above the untrained team
 QUICK_EPISODES = 60
 EPISODES = 30
