@@ -249,3 +249,14 @@ def test_bench_train_measures_both_trainers_in_one_run():
     assert all(r["agent_steps_per_s"] > 0 for r in result["rows"])
     poca = min(r["agent_steps_per_s"] for r in result["rows"] if r["trainer"] == "poca")
     assert result["ratio"] == pytest.approx(poca / result["sb3_agent_steps_per_s"])
+
+
+@pytest.mark.parametrize("frame, controller", [("world", "turn"), ("ego", "compass")])
+def test_a_team_trains_with_the_controller_swapped(tmp_path, frame, controller):
+    """The controller ablation: actions take the controller's format, not the frame's."""
+    config = POCAConfig(env="push_block", frame=frame, preset="tiny", n_envs=2, horizon=8,
+                        minibatch=16, epochs=1,
+                        env_options={"controller": controller, "heading_marker": True,
+                                     "rotate_arena": False})
+    row = train_poca(config, 64, str(tmp_path / "run"), progress=False)
+    assert row["agent_steps"] >= 64, row

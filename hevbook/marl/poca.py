@@ -525,9 +525,10 @@ def to_env_actions(env, actions: np.ndarray) -> dict:
         actions: ``(live agents, branches)`` integers, rows in the order of ``env.agents``.
 
     Returns:
-        ``{agent: action}``: arrays for the world frame, ints for the ego frames.
+        ``{agent: action}``: arrays with the compass controller (the world frame's), ints with
+        the turn controller (the ego frames').
     """
-    if env.frame == "world":
+    if env.controller == "compass":
         return {a: actions[i].astype(np.int64) for i, a in enumerate(env.agents)}
     return {a: int(actions[i, 0]) for i, a in enumerate(env.agents)}
 

@@ -123,6 +123,7 @@ class AgentVecEnv(VecEnv):
                      for _ in range(int(n_envs))]
         first = self.envs[0]
         self.env_name, self.frame = env, frame
+        self.controller = first.controller  # compass actions are pairs, turn actions one int
         self.possible_agents = list(first.possible_agents)
         self.n_agents = len(self.possible_agents)
         self.n_copies = int(n_envs)
@@ -204,12 +205,13 @@ class AgentVecEnv(VecEnv):
         """Store one action per slot for :meth:`step_wait` (those of padded slots are ignored).
 
         Args:
-            actions: ``(num_envs, 2)`` in the world frame, ``(num_envs,)`` in the ego frames.
+            actions: ``(num_envs, 2)`` with the compass controller (the world frame's),
+                ``(num_envs,)`` with the turn controller (the ego frames').
         """
         self._actions = np.asarray(actions)
 
     def _action(self, a):
-        if self.frame == "world":
+        if self.controller == "compass":
             return np.asarray(a, dtype=np.int64).reshape(2)
         return int(np.asarray(a).reshape(()))
 
@@ -862,7 +864,7 @@ class SB3TeamPolicy:
                 acts = np.stack([c.probs.argmax(dim=1).numpy() for c in cats], axis=1)
             else:
                 acts = np.stack([self._sample(c.probs.numpy()) for c in cats], axis=1)
-        if env.frame == "world":
+        if env.controller == "compass":
             return {a: acts[k].astype(np.int64) for k, a in enumerate(agents)}
         return {a: int(acts[k, 0]) for k, a in enumerate(agents)}
 
