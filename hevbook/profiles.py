@@ -75,7 +75,7 @@ PROFILES: dict[str, Profile] = {
     "book": Profile("book", episodes=10, soak_steps=2_000, animation_steps=160,
                     animation_stride=2, bench_steps=2_000, image_size=(120, 56),
                     perception_episodes=12, perception_episode_steps=80, perception_steps=100,
-                    marl_steps=114_688),
+                    marl_steps=131_072),
     "paper": Profile("paper", episodes=100, soak_steps=20_000, animation_steps=400,
                      animation_stride=1, bench_steps=10_000, image_size=(480, 224),
                      perception_episodes=2_000, perception_episode_steps=80,

@@ -10,8 +10,8 @@ library versions, but not across CPUs.
   for QUICK_STEPS agent steps (about two minutes on two cores), with minibatches of 256 (four
   gradient steps where the stock 1,024 takes one, for about the same compute, as the experiment
   grid trains). Measured on QUICK_EPISODES evaluation episodes, against the untrained team's
-  0.17 blocks an episode: 0.42 after 131,072 steps, 0.30 after 98,304, and chapter 4's run with
-  seed 1 (114,688 steps) 0.32 against 0.15, hence a margin of 0.1. At 98,304 steps, with the
+  0.17 blocks an episode: 0.42 after 131,072 steps, 0.30 after 98,304, and with seed 1 (114,688
+  steps of chapter 4's curriculum) 0.32 against 0.15, hence a margin of 0.1. At 98,304 steps, with the
   stock minibatch the run learned nothing (0.17 on 30 episodes), nor with a learning rate four
   times higher and an entropy bonus of 0.01 (0.17). With the learning rate at 1e-12 (the config
   refuses 0) the check fails: the trained team is then the untrained one.
