@@ -127,7 +127,7 @@ def test_findings_markdown_reads_the_committed_results():
 
 #: chapters that do not state their runtime yet: they were being rewritten when the line was
 #: introduced (issue 22); each gets the ``{hevbook-runtime}`` line and leaves this set.
-RUNTIME_LINE_PENDING = {"book/04_learning_to_cooperate", "book/05_perception"}
+RUNTIME_LINE_PENDING: set[str] = set()  # chapters 4 and 5 state it since their speed-up
 
 
 @pytest.mark.parametrize("docname", CHAPTERS)
