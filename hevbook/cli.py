@@ -388,7 +388,7 @@ def _bench_train(args) -> int:
     where = f"; results in {args.json}" if args.json else ""
     print(f"bench train: MA-POCA {result['poca_agent_steps_per_s']:.0f} agent steps/s, SB3 PPO "
           f"{result['sb3_agent_steps_per_s']:.0f}, ratio {result['ratio']:.2f} (target >= "
-          f"{result['target']:g}, aim {result['aim']:g}), {result['settings']['threads']} "
+          f"{result['target']:g}, floor {result['floor']:g}), {result['settings']['threads']} "
           f"threads, load {result['load_average_before'][0]:.2f} before{where}")
     return 0
 
