@@ -423,19 +423,21 @@ def find_run(kind: str, profile: str, run_id: str):
 
 
 #: costs used by :func:`grid_cost`, measured on this project's 2-core machine with one thread a
-#: run, wall-clock seconds of the grid's own runs (two at a time; those run three at a time
-#: scaled by 2/3): per perception step (batch 8, CNN, 120 x 56; Push Block 945 s and Planar
-#: Construction 1,347 s for 3,000 steps, Dungeon Escape taken as Push Block), per closed-loop
-#: decision (rendering and one HEV-CVT inference; an estimate), per 1,000 MARL agent steps
-#: (Push Block ``tiny`` 938 s for 1 M; Dungeon Escape ``book`` 1,454 s for 800 k and Planar
-#: Construction ``book`` 927 s for 500 k, three at a time), per recorded sample (Planar
-#: Construction, six cameras: 0.015 s beside two other jobs; Push Block tiny 0.0034).
+#: run, wall-clock seconds. Per perception step (batch 8, CNN, 120 x 56; Push Block 945 s and
+#: Planar Construction 1,347 s for 3,000 steps of the grid's own runs, two at a time; Dungeon
+#: Escape taken as Push Block), per closed-loop decision (rendering and one HEV-CVT inference;
+#: an estimate), per recorded sample (Planar Construction, six cameras: 0.015 s beside two other
+#: jobs; Push Block tiny 0.0034). Per 1,000 MARL agent steps, after the compiled grid kernels and
+#: the leaner MA-POCA update (2026-12-18): the grid's seed-0 world-frame config of each env
+#: trained for 65,536 agent steps, two runs at a time on the idle machine, the first update left
+#: out (Push Block ``tiny`` 0.63, its ego frame 0.65; Dungeon Escape ``book`` 1.00; Planar
+#: Construction ``book`` 1.10; before them the grid's own runs took 0.94, 1.21 and 1.24).
 #: Recording and closed-loop costs count every episode to its limit: an upper bound.
 _COST = {"perception_step_s": {"push_block": 0.315, "dungeon_escape": 0.315,
                                "planar_construction": 0.449},
          "record_sample_s": 0.01, "loop_decision_s": 0.02,
-         "marl_kilostep_s": {"push_block": 0.94, "dungeon_escape": 1.21,
-                             "planar_construction": 1.24}}
+         "marl_kilostep_s": {"push_block": 0.63, "dungeon_escape": 1.00,
+                             "planar_construction": 1.10}}
 
 
 def training_cost(run) -> float:
