@@ -19,12 +19,8 @@ TINY = dict(cnn_width=8, dim=32, heads=2, head_dim=16, camera_hidden=16,
             decoder_channels=(16, 16, 8))
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+#: every test of this module runs with one torch thread (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -25,12 +25,8 @@ def tiny_config(**changes):
     return SB3PPOConfig(**values)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+#: every test of this module runs with one torch thread (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def random_actions(venv, rng):

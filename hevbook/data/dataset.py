@@ -273,7 +273,29 @@ def split_by_episode(dataset: PerceptionDataset, fraction: float,
     return np.flatnonzero(~is_val).tolist(), np.flatnonzero(is_val).tolist()
 
 
-class ShardGroupedSampler(Sampler):
+class EpochShuffledSampler(Sampler):
+    """The base of the dataset's samplers: ``indices`` drawn in an order that ``seed`` and the
+    epoch set by :meth:`set_epoch` decide, so every epoch is shuffled anew and reproducibly.
+    Subclasses set ``indices``, ``seed`` and ``epoch`` and define ``__iter__``.
+    """
+
+    indices: np.ndarray
+    seed: int
+    epoch: int
+
+    def set_epoch(self, epoch: int) -> None:
+        """Use the shuffle of ``epoch`` from the next iteration on.
+
+        Args:
+            epoch: the epoch number; with ``seed`` it seeds the shuffle.
+        """
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+class ShardGroupedSampler(EpochShuffledSampler):
     """Shuffled indices that visit shards a few at a time, so the shard cache is not thrashed:
     each epoch the shards are shuffled, taken ``group`` at a time, and the samples of a group
     are shuffled together.
@@ -299,17 +321,6 @@ class ShardGroupedSampler(Sampler):
             raise ValueError(f"group must be a positive integer, got {group!r}")
         self.seed, self.epoch = seed, 0
 
-    def set_epoch(self, epoch: int) -> None:
-        """Use the shuffle of ``epoch`` from the next iteration on.
-
-        Args:
-            epoch: the epoch number; with ``seed`` it seeds the shuffle.
-        """
-        self.epoch = int(epoch)
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
     def __iter__(self):
         rng = np.random.default_rng([self.seed, self.epoch])
         shards = rng.permutation(np.unique(self.shard))
@@ -318,7 +329,7 @@ class ShardGroupedSampler(Sampler):
             yield from (int(i) for i in rng.permutation(chosen))
 
 
-class DatasetShuffleSampler(Sampler):
+class DatasetShuffleSampler(EpochShuffledSampler):
     """Indices shuffled across the whole dataset every epoch, the alternative to
     :class:`ShardGroupedSampler`'s mixing of a few shards at a time. Every shard is read in every
     stretch of the epoch, so the dataset must be held in memory whole: open it with
@@ -344,17 +355,6 @@ class DatasetShuffleSampler(Sampler):
                              f"dataset keeps {dataset.cache_shards} in memory; open it with "
                              f"cache_shards=None (all shards) or use ShardGroupedSampler")
         self.seed, self.epoch = seed, 0
-
-    def set_epoch(self, epoch: int) -> None:
-        """Use the shuffle of ``epoch`` from the next iteration on.
-
-        Args:
-            epoch: the epoch number; with ``seed`` it seeds the shuffle.
-        """
-        self.epoch = int(epoch)
-
-    def __len__(self) -> int:
-        return len(self.indices)
 
     def __iter__(self):
         rng = np.random.default_rng([self.seed, self.epoch])

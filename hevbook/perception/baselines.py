@@ -126,11 +126,7 @@ class MapPrior:
         Raises:
             ValueError: where the batch's map is not the prior's shape.
         """
-        target = batch["target"]
-        if tuple(target.shape[1:]) != tuple(self.occupancy.shape):
-            raise ValueError(f"the prior is {tuple(self.occupancy.shape)}, the batch's targets "
-                             f"are {tuple(target.shape[1:])}")
-        return self.occupancy.to(target.dtype).expand(target.shape[0], *self.occupancy.shape)
+        return self._for_batch(self.occupancy, batch)
 
     def with_thresholds(self, thresholds) -> "MapPrior":
         """The same means with other per-class thresholds.
@@ -183,11 +179,16 @@ class MapPrior:
         Raises:
             ValueError: where the batch's map is not the prior's shape.
         """
+        return self._for_batch(self.mask, batch)
+
+    @staticmethod
+    def _for_batch(prior_map: torch.Tensor, batch: dict) -> torch.Tensor:
+        """``prior_map`` repeated for every sample of ``batch``, in the targets' dtype."""
         target = batch["target"]
-        if tuple(target.shape[1:]) != tuple(self.mask.shape):
-            raise ValueError(f"the prior is {tuple(self.mask.shape)}, the batch's targets are "
+        if tuple(target.shape[1:]) != tuple(prior_map.shape):
+            raise ValueError(f"the prior is {tuple(prior_map.shape)}, the batch's targets are "
                              f"{tuple(target.shape[1:])}")
-        return self.mask.to(target.dtype).expand(target.shape[0], *self.mask.shape)
+        return prior_map.to(target.dtype).expand(target.shape[0], *prior_map.shape)
 
     def save(self, path: str) -> None:
         """Write the prior (occupancy, thresholds, classes) atomically, for
