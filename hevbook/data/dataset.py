@@ -275,7 +275,8 @@ def split_by_episode(dataset: PerceptionDataset, fraction: float,
 
 class EpochShuffledSampler(Sampler):
     """The base of the dataset's samplers: ``indices`` drawn in an order that ``seed`` and the
-    epoch set by :meth:`set_epoch` decide, so every epoch is shuffled anew and reproducibly.
+    epoch set by :meth:`~hevbook.data.dataset.EpochShuffledSampler.set_epoch` decide, so every
+    epoch is shuffled anew and reproducibly.
     Subclasses set ``indices``, ``seed`` and ``epoch`` and define ``__iter__``.
     """
 
@@ -305,7 +306,9 @@ class ShardGroupedSampler(EpochShuffledSampler):
         indices: the sample indices to draw from (e.g. the training side of
             :func:`split_by_episode`); default all.
         group: shards mixed at once; at most the dataset's ``cache_shards``.
-        seed: the shuffle; call :meth:`set_epoch` to change it every epoch.
+        seed: the shuffle; call
+            :meth:`~hevbook.data.dataset.EpochShuffledSampler.set_epoch` to change it every
+            epoch.
 
     Raises:
         ValueError: for a ``group`` below 1.
@@ -338,7 +341,9 @@ class DatasetShuffleSampler(EpochShuffledSampler):
     Args:
         dataset: a :class:`PerceptionDataset` whose cache holds every shard the indices touch.
         indices: the sample indices to draw from; default all.
-        seed: the shuffle; call :meth:`set_epoch` to change it every epoch.
+        seed: the shuffle; call
+            :meth:`~hevbook.data.dataset.EpochShuffledSampler.set_epoch` to change it every
+            epoch.
 
     Raises:
         ValueError: where the dataset's ``cache_shards`` is smaller than the number of shards
