@@ -137,9 +137,11 @@ def bench_envs(steps: int, repeats: int = 3, envs=None, frames=None, progress=Tr
         runs = ", ".join(f"{r:.0f}" for r in peer["steps_per_s_runs"])
         print(f"\nmpe2 simple_spread: {peer['steps_per_s']:.0f} steps/s (best of {runs})")
         for row in rows:
-            flag = "ok" if row["ratio"] >= row["target"] else "below target"
+            flag = ("ok" if row["ratio"] >= row["target"] else
+                    "below target" if row["ratio"] >= row["floor"] else "below the floor")
             print(f"{row['env']:<22} {row['frame']:<12} {row['steps_per_s']:>10.0f} steps/s  "
-                  f"{row['ratio']:.2f}x mpe2 (target {row['target']}x: {flag})", flush=True)
+                  f"{row['ratio']:.2f}x mpe2 (target {row['target']}x, floor {row['floor']}x: "
+                  f"{flag})", flush=True)
     return {"benchmark": "envs", "steps": steps, "repeats": repeats, "machine": machine_info(),
             "grid_kernels": kernels, "peer": peer, "rows": rows}
 

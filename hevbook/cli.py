@@ -142,9 +142,8 @@ def _cmd_train_perception(args) -> int:
 
 
 def _bench_perception(args) -> int:
-    from . import bench
-    from .provenance import source_commit, write_json
     from .perception.benchmark import bench_perception
+    from .provenance import source_commit, write_json
 
     if args.steps is not None and args.steps < 1:
         print(f"hevbook bench: --steps must be positive, got {args.steps}", file=sys.stderr)
@@ -256,8 +255,6 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
-    import json
-
     from .provenance import source_commit, write_json
     from .marl.evaluate import evaluate_runs
 
@@ -372,9 +369,8 @@ def _cmd_experiment(args) -> int:
 
 
 def _bench_train(args) -> int:
-    from . import bench
-    from .provenance import source_commit, write_json
     from .marl.benchmark import bench_train
+    from .provenance import source_commit, write_json
 
     if args.steps is not None and args.steps < 1:
         print(f"hevbook bench: --steps must be positive, got {args.steps}", file=sys.stderr)
@@ -386,10 +382,13 @@ def _bench_train(args) -> int:
     if args.json:
         write_json(result, args.json)
     where = f"; results in {args.json}" if args.json else ""
+    verdict = ("meets the target" if result["ratio"] >= result["target"] else
+               "meets the floor" if result["ratio"] >= result["floor"] else "below the floor")
     print(f"bench train: MA-POCA {result['poca_agent_steps_per_s']:.0f} agent steps/s, SB3 PPO "
           f"{result['sb3_agent_steps_per_s']:.0f}, ratio {result['ratio']:.2f} (target >= "
-          f"{result['target']:g}, floor {result['floor']:g}), {result['settings']['threads']} "
-          f"threads, load {result['load_average_before'][0]:.2f} before{where}")
+          f"{result['target']:g}, floor {result['floor']:g}: {verdict}), "
+          f"{result['settings']['threads']} threads, load "
+          f"{result['load_average_before'][0]:.2f} before{where}")
     return 0
 
 

@@ -43,8 +43,17 @@ def _all_docnames() -> list[str]:
                 names.append(re.sub(r"\.(md|ipynb)$", "", entry["file"]))
             walk(entry.get("sections"))
 
-    walk(toc.get("chapters"))
+    for part in toc.get("parts", [{"chapters": toc.get("chapters")}]):
+        walk(part.get("chapters"))
     return names
+
+
+def test_every_page_of_the_toc_is_walked():
+    """The walk sees the chapters of every part and the sections under them (the API pages),
+    not only the root."""
+    names = _all_docnames()
+    assert set(pages.toc_chapters(TOC)) <= set(names)
+    assert "book/api/envs" in names and len(names) > len(pages.toc_chapters(TOC)) + 1
 
 
 CHAPTERS = pages.toc_chapters(TOC)
@@ -125,11 +134,6 @@ def test_findings_markdown_reads_the_committed_results():
         assert "no team learned the task" in text, name
 
 
-#: chapters that do not state their runtime yet: they were being rewritten when the line was
-#: introduced (issue 22); each gets the ``{hevbook-runtime}`` line and leaves this set.
-RUNTIME_LINE_PENDING: set[str] = set()  # chapters 4 and 5 state it since their speed-up
-
-
 @pytest.mark.parametrize("docname", CHAPTERS)
 def test_every_notebook_chapter_has_a_timing_and_states_it(docname):
     path = _source(docname)
@@ -138,14 +142,11 @@ def test_every_notebook_chapter_has_a_timing_and_states_it(docname):
     timings = pages.read_timings(ROOT / pages.TIMINGS_FILE)
     sentence = pages.runtime_sentence(timings, docname)  # a time in both profiles
     assert "`book` profile" in sentence and "`ci` profile" in sentence
-    states = "```{hevbook-runtime}" in pages.page_markdown(path)
-    if docname in RUNTIME_LINE_PENDING:
-        assert not states, f"{docname} states its runtime: remove it from RUNTIME_LINE_PENDING"
-    else:
-        assert states, f"{docname} does not state its runtime at the top"
+    assert "```{hevbook-runtime}" in pages.page_markdown(path), \
+        f"{docname} does not state its runtime at the top"
 
 
-def test_runtime_of_an_unmeasured_chapter_is_an_error(tmp_path):
+def test_runtime_of_an_unmeasured_chapter_is_an_error():
     timings = {"profiles": {p: {"machine": "m", "conditions": "idle", "seconds": {}}
                             for p in pages.PROFILES}}
     with pytest.raises(KeyError, match="book/09_new"):

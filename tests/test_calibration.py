@@ -121,8 +121,9 @@ def test_the_prior_fit_keeps_its_thresholds_and_matches_the_shared_calibration(s
     for c in seen_dataset.manifest["classes"]:
         assert soft[f"iou@fit/{c}"] == pytest.approx(hard[f"iou@0.4/{c}"])
     recalibrated = prior.calibrate(seen_dataset, range(8))
-    assert len(recalibrated.thresholds) == 3 and torch.equal(recalibrated.occupancy,
-                                                             prior.occupancy)
+    assert torch.equal(recalibrated.occupancy, prior.occupancy)
+    chosen = calibrate_thresholds(prior.occupancy_probabilities, seen_dataset, range(8))
+    assert list(recalibrated.thresholds) == pytest.approx(list(chosen))
 
 
 def test_score_predictor_calibrates_apart_and_reports_all_and_visible_cells(seen_dataset):

@@ -44,7 +44,7 @@ def test_a_camera_looking_east_sees_east_and_not_west():
     seen = visible_cells(centers, [[0.0, 0.0, 0.0]], [True], rig)  # at the origin, facing east
     assert seen[_cell(centers, 8.5, 0.5)] and seen[_cell(centers, 11.5, 0.5)]
     assert not seen[_cell(centers, -8.5, 0.5)]          # behind it
-    assert not seen[_cell(centers, 2.5, 0.5)]           # nearer than the image's bottom row (4.4 m)
+    assert not seen[_cell(centers, 2.5, 0.5)]           # nearer than the image's bottom row (4.5 m)
     assert not seen[_cell(centers, 6.5, 6.5)]           # 45 degrees left: outside the half fov
     assert not seen[:, centers[0, :, 0] < 0].any()      # nothing west of the camera
     # the near edge is where the bottom image row meets the floor: 1.35 f / (H/2 - 0.5 ... + 0.5)
@@ -289,10 +289,13 @@ def test_a_flipped_sample_sees_the_mirrored_rays(visible_dataset):
     env = hevbook.make_env("push_block")
     sensor = env.ground_truth_sensor("world")
     pose = sensor.poses(np.zeros((1, 3)))[0]
+    checked = 0
     for x, y in q[:, :2].double().numpy():
         row, col, inside = sensor.cell_of(np.array([x, y]), pose)
         if inside:
             assert flipped["target"][0, row, col] == 1
+            checked += 1
+    assert checked > 0, "no mirrored agent fell inside the map: the check above saw nothing"
 
 
 def test_a_flipped_sample_trains(visible_dataset, tmp_path):

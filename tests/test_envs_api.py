@@ -216,6 +216,14 @@ def test_the_controller_option_sets_the_action_space_whatever_the_frame(name, fr
     wrong = 1 if controller == "compass" else np.array([1, 0])
     with pytest.raises(ValueError, match="outside the action space"):
         env.step({a: wrong for a in env.agents})
+    # the random baseline acts in the controller's format too
+    obs, _ = env.reset(seed=0)
+    random_team = RandomPolicy(seed=0)
+    for _ in range(5):
+        actions = random_team(env, obs)
+        assert all(space.contains(np.asarray(a) if controller == "compass" else a)
+                   for a in actions.values()), actions
+        obs, *_ = env.step(actions)
 
 
 @pytest.mark.parametrize("frame, controller", CONTROLLER_PAIRS)

@@ -142,7 +142,10 @@ def test_table3_for_the_page_says_no_team_learned_where_all_timed_out():
     root = Path(__file__).resolve().parents[1] / "results" / "experiments" / "book"
     table = findings.read_summaries(str(root))["marl"]
     page = tables.marl_markdown(table)
+    timed_out = [name for name, row in table["rows"].items()
+                 if row["verdict"] is not None and findings.no_team_learned(row)]
+    assert timed_out, "no stored Table 3 row has every team timing out: nothing to check here"
     for name, row in table["rows"].items():
-        if row["verdict"] is not None and findings.no_team_learned(row):
+        if name in timed_out:
             assert f"* {name}: **no team learned the task**" in page
             assert f"* {name}: **inconclusive**" not in page

@@ -12,7 +12,8 @@ import hevbook
 from hevbook.marl.networks import GridEncoder, action_branches
 from hevbook.marl.poca import (POCACritic, POCAConfig, POCAPolicy, ResidualSelfAttention,
                                VectorTeams, build_actor, build_critic, collect_rollout,
-                               lambda_returns, load_run, poca_update, train_poca)
+                               lambda_returns, load_run, poca_update, to_env_actions,
+                               train_poca)
 from hevbook.envs.rollout import run_episode
 
 torch.set_num_threads(1)
@@ -260,3 +261,9 @@ def test_a_team_trains_with_the_controller_swapped(tmp_path, frame, controller):
                                      "rotate_arena": False})
     row = train_poca(config, 64, str(tmp_path / "run"), progress=False)
     assert row["agent_steps"] >= 64, row
+    env = hevbook.make_env("push_block", frame=frame, preset="tiny", controller=controller)
+    env.reset(seed=0)
+    actions = to_env_actions(env, np.ones((len(env.agents), 2), dtype=np.int64))
+    for agent, action in actions.items():
+        assert env.action_space(agent).contains(action), (controller, action)
+        assert isinstance(action, int) == (controller == "turn"), (controller, action)

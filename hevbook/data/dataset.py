@@ -98,6 +98,21 @@ class PerceptionDataset(Dataset):
         self._verified: set[int] = set()
         self._cache: OrderedDict[int, dict] = OrderedDict()
 
+    def require_visibility(self, why: str) -> None:
+        """Refuse, naming ``why``, what needs the per-cell visibility masks on a dataset
+        recorded without them.
+
+        Args:
+            why: what asked for them, as the error should say it (``"loss_cells='visible'"``).
+
+        Raises:
+            ValueError: when the dataset has no visibility masks.
+        """
+        if not self.has_visibility:
+            raise ValueError(f"{why} needs the visible cells, but the dataset at {self.path} was "
+                             f"recorded without visibility masks (record_dataset(..., "
+                             f"visibility=True))")
+
     def __len__(self) -> int:
         return int(self._starts[-1])
 

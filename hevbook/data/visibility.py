@@ -11,7 +11,7 @@ Without ``occluders`` occlusion is not modelled: a cell behind a wall or a block
 as visible when it is inside a frustum. So that mask is an upper bound of what the cameras see;
 it removes the cells that no camera could show at all (behind the team, below the near edge of
 every image: with level cameras at 1.35 m and a 66-degree horizontal field of view at 120 x 56
-pixels, the nearest floor a camera sees is about 4.4 m away). With ``occluders`` (the scene's
+pixels, the nearest floor a camera sees is about 4.5 m away). With ``occluders`` (the scene's
 footprints as prisms of their kinds' heights, :class:`~hevbook.sensors.grid.Footprints`), a
 cell also needs a clear line of sight: the segment from the optical centre down to the cell's
 centre on the floor must pass above every other object (an object standing on the cell itself

@@ -25,7 +25,7 @@ class RandomPolicy:
     def __call__(self, env, observations) -> dict:
         """Actions for the live agents of ``env`` (``observations`` are not read)."""
         space = env.action_space(env.possible_agents[0])
-        if env.frame == "world":
+        if env.controller == "compass":  # the action format is the controller's, not the frame's
             acts = self.rng.integers(0, 3, size=(len(env.agents), 2))
             return {a: acts[i] for i, a in enumerate(env.agents)}
         acts = self.rng.integers(0, space.n, size=len(env.agents))

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..marl.evaluate import PAPER_UNIT
 from ..marl.stats import probability_of_improvement, stratified_bootstrap_ci
+from .findings import no_team_learned
 from .grid import FRAMES
 
 #: Table 2 of the paper: HEV-CVT validation IoU (%), one model per cell.
@@ -492,7 +493,7 @@ def marl_markdown(table: dict) -> str:
     for name, row in table["rows"].items():
         if row["verdict"] is None:
             continue
-        if row["cells"] and all(c["success"]["high"] == 0 for c in row["cells"].values()):
+        if no_team_learned(row):
             # every team timed out: no comparison, whatever the intervals of the timeouts say
             lines.append(f"* {name}: **no team learned the task** at this budget (no frame's "
                          "team finished an evaluation episode)")

@@ -135,10 +135,8 @@ def _check_cells(cells, dataset) -> tuple[str, ...]:
     bad = [c for c in cells if c not in CELL_SETS]
     if bad or not cells:
         raise ValueError(f"unknown cell sets {bad or cells!r}; allowed: {list(CELL_SETS)}")
-    if "visible" in cells and not getattr(dataset, "has_visibility", False):
-        raise ValueError(f"cells {list(cells)} asks for the visible cells, but the dataset at "
-                         f"{getattr(dataset, 'path', '?')} was recorded without visibility "
-                         f"masks (record_dataset(..., visibility=True))")
+    if "visible" in cells:
+        dataset.require_visibility(f"cells {list(cells)}")
     return cells
 
 

@@ -298,10 +298,8 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
         raise ValueError("evaluate needs at least one sample")
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
-    if visible_cells and not getattr(dataset, "has_visibility", False):
-        raise ValueError(f"visible_cells=True, but the dataset at {getattr(dataset, 'path', '?')} "
-                         f"was recorded without visibility masks (record_dataset(..., "
-                         f"visibility=True))")
+    if visible_cells:
+        dataset.require_visibility("visible_cells=True")
     model = predictor if isinstance(predictor, HEVCVT) else getattr(predictor, "model", None)
     if isinstance(predictor, HEVCVT):
         predictor = model_probabilities(predictor)
@@ -425,10 +423,8 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
                          f"to continue it, or choose another --out")
     dataset = open_dataset(config.data, target=config.target,
                            cache_shards=None if config.sampler == "shuffle" else 2)
-    if config.loss_cells == "visible" and not dataset.has_visibility:
-        raise ValueError(f"loss_cells='visible' needs visibility masks; the dataset at "
-                         f"{config.data} was recorded without them (record_dataset(..., "
-                         f"visibility=True))")
+    if config.loss_cells == "visible":
+        dataset.require_visibility("loss_cells='visible'")
     train_idx, val_idx = split_by_episode(dataset, config.val_fraction, seed=config.seed)
     spe = len(train_idx) // config.batch_size
     if spe < 1:

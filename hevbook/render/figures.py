@@ -65,10 +65,7 @@ def class_legend(target, channel_names, title: str | None = None, ncol: int | No
         kwargs.setdefault("loc", "lower center")
         kwargs.setdefault("bbox_to_anchor", (0.5, 0.0))
         kwargs.setdefault("frameon", False)
-        legend = target.legend(handles=handles, ncol=ncol, title=title, **kwargs)
-    else:
-        legend = target.legend(handles=handles, ncol=ncol, title=title, **kwargs)
-    return legend
+    return target.legend(handles=handles, ncol=ncol, title=title, **kwargs)
 
 
 def reserve_legend_space(fig, rows: int = 1, inches: float = 0.4) -> None:
