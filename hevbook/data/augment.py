@@ -81,7 +81,7 @@ def flip_east_west(item: dict, manifest: dict) -> dict:
     Args:
         item: a :class:`~hevbook.data.dataset.PerceptionDataset` item (``images``,
             ``intrinsics``, ``rotations``, ``camera_valid``, ``target``, and ``visible`` and
-            ``agent_poses`` where present).
+            ``agent_poses`` and ``world_poses`` where present).
         manifest: the dataset's manifest (the rig's yaws, ``n_agents``, the image width).
 
     Returns:
@@ -109,12 +109,13 @@ def flip_east_west(item: dict, manifest: dict) -> dict:
     out["target"] = item["target"].flip(-1)
     if "visible" in item:
         out["visible"] = item["visible"].flip(-1)
-    if "agent_poses" in item:
-        poses = item["agent_poses"].clone()
-        poses[:, 0] = -poses[:, 0]  # every env's world map is centred on x = 0
-        heading = np.pi - poses[:, 2]
-        poses[:, 2] = torch.atan2(torch.sin(heading), torch.cos(heading))
-        out["agent_poses"] = poses
+    for key in ("agent_poses", "world_poses"):
+        if key in item:
+            poses = item[key].clone()
+            poses[:, 0] = -poses[:, 0]  # every env's world map is centred on x = 0
+            heading = np.pi - poses[:, 2]
+            poses[:, 2] = torch.atan2(torch.sin(heading), torch.cos(heading))
+            out[key] = poses
     return out
 
 

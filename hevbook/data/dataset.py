@@ -40,7 +40,10 @@ class PerceptionDataset(Dataset):
     * ``target``: float32 ``(classes, h, w)``, the ground truth in the chosen frame,
     * ``episode``, ``step``, ``seed``, ``reference_agent`` (ints) and ``env`` (str),
     * ``agent_poses``: float32 ``(n_agents, 3)`` true poses, only with ``include_poses=True``
-      (for analysis; never a model input),
+      (for analysis and the pose head's supervision; never an input of a model that estimates
+      its poses),
+    * ``world_poses``: the same poses in the world map's frame (``x`` and ``y`` from the map's
+      centre, :attr:`world_map_centre`; the heading as it is), only with ``include_poses=True``,
     * ``visible``: bool ``(h, w)``, the cells of the target frame inside a live camera's frustum
       (:mod:`hevbook.data.visibility`), only where the dataset was recorded with visibility
       (:attr:`has_visibility`; a version 1 dataset never has it).
@@ -97,6 +100,19 @@ class PerceptionDataset(Dataset):
              for s in shards] or [np.zeros(0, dtype=np.int64)])
         self._verified: set[int] = set()
         self._cache: OrderedDict[int, dict] = OrderedDict()
+
+    @property
+    def world_map_centre(self) -> np.ndarray:
+        """World ``(x, y)`` of the world map's centre (the arena's, from the recorded env's
+        ground-truth sensor), float32 ``(2,)``."""
+        if getattr(self, "_world_map_centre", None) is None:
+            from ..envs import make_env
+
+            env = make_env(self.manifest["env"], **self.manifest["env_options"])
+            self._world_map_centre = np.asarray(env.ground_truth_sensor("world").center[:2],
+                                                dtype=np.float32)
+            env.close()
+        return self._world_map_centre
 
     def require_visibility(self, why: str) -> None:
         """Refuse, naming ``why``, what needs the per-cell visibility masks on a dataset
@@ -227,7 +243,11 @@ class PerceptionDataset(Dataset):
             "env": self.manifest["env"],
         }
         if self.include_poses:
-            item["agent_poses"] = torch.from_numpy(a["agent_poses"][j].astype(np.float32))
+            poses = a["agent_poses"][j].astype(np.float32)
+            item["agent_poses"] = torch.from_numpy(poses)
+            world = poses.copy()
+            world[:, :2] -= self.world_map_centre
+            item["world_poses"] = torch.from_numpy(world)
         if self.has_visibility:
             item["visible"] = torch.from_numpy(a[f"visible_{self.target}"][j].copy())
         return item

@@ -49,8 +49,18 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .grounding import (GEOMETRIES, GROUNDINGS, MAP_FRAMES, PoseHead, agent_alive, agent_splat,
+                        attention_geometry, camera_poses, map_rays, query_centres,
+                        reference_agents, to_map_frame)
+
 #: the backbones :class:`HEVCVTConfig` accepts.
 BACKBONES = ("cnn",) + tuple(f"efficientnet-b{i}" for i in range(8))
+#: where a feature pixel's ray passes through its image (:class:`HEVCVTConfig`).
+RAY_CENTRES = ("receptive_field", "cell")
+#: the grid the pose head pools each camera's stride-16 features to (rows, columns).
+_POSE_FEATURES = (4, 8)
+#: fields added after the first models were saved, with the value an older config means.
+_SAVED_BEFORE = {"ray_centres": "cell"}
 
 
 def _positive_int(name, value):
@@ -79,6 +89,28 @@ class HEVCVTConfig:
         ray_embedding: add the embedding of each feature pixel's ray direction to the keys.
         rig_embedding: add a learned embedding of the camera slot to the keys.
         decoder_channels: channels of the three upsampling blocks.
+        ray_centres: where a feature pixel's ray passes through the image: ``"receptive_field"``
+            (the centre of its receptive field: pixel ``stride * j`` for :class:`SmallCNN`) or
+            ``"cell"`` (the centre of the image cell the feature map's grid divides it into,
+            up to ``(stride - 1) / 2`` pixels off; the first models were trained with it).
+        grounding: where the pose that grounds the attention comes from (**design**,
+            :ref:`design notes <design-hev-cvt-grounding>`): ``"none"`` (the paper's variant:
+            no pose anywhere), ``"estimated"`` (the model's own :class:`~hevbook.perception.
+            grounding.PoseHead`, trained on the recorded poses; nothing but images, ``K`` and
+            ``R`` at inference) or ``"true"`` (the recorded pose is given: the ceiling of a
+            learned pose, for analysis).
+        geometry: with grounding, the geometric forms fed into the attention, any of
+            ``"bearing"``, ``"range"`` and ``"cvt"`` (:mod:`hevbook.perception.grounding`).
+        agent_splat: with grounding, draw each agent's position and heading into the map
+            channels the head reads.
+        map_frame: the frame of the predicted map (``"world"``, ``"ego"``, ``"ego_forward"``).
+        cameras_per_agent: cameras of each agent (cameras are ordered by agent).
+        cell_size: metres per map cell.
+        world_map_size: ``(rows, columns)`` of the world map, whose frame the pose head
+            estimates poses in.
+        camera_height: metres of the cameras above the floor.
+        forward_offset: metres the ``ego_forward`` map's centre lies ahead of its agent.
+        pose_hidden: width of the pose head's MLP.
     """
 
     classes: int = 3
@@ -93,10 +125,23 @@ class HEVCVTConfig:
     ray_embedding: bool = True
     rig_embedding: bool = True
     decoder_channels: tuple[int, int, int] = field(default=(128, 64, 32))
+    ray_centres: str = "receptive_field"
+    grounding: str = "none"
+    geometry: tuple[str, ...] = field(default=("bearing", "range"))
+    agent_splat: bool = True
+    map_frame: str = "world"
+    cameras_per_agent: int = 2
+    cell_size: float = 0.4
+    world_map_size: tuple[int, int] = (64, 64)
+    camera_height: float = 1.35
+    forward_offset: float = 0.0
+    pose_hidden: int = 128
 
     def __post_init__(self):
         self.map_size = tuple(self.map_size)
+        self.world_map_size = tuple(self.world_map_size)
         self.decoder_channels = tuple(self.decoder_channels)
+        self.geometry = tuple(self.geometry)
         for name in ("classes", "n_cameras", "cnn_width", "dim", "heads", "head_dim",
                      "camera_hidden"):
             _positive_int(name, getattr(self, name))
@@ -111,9 +156,37 @@ class HEVCVTConfig:
                              f"{self.decoder_channels!r}")
         for c in self.decoder_channels:
             _positive_int("decoder_channels", c)
-        for name in ("ray_embedding", "rig_embedding"):
+        for name in ("ray_embedding", "rig_embedding", "agent_splat"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        if self.ray_centres not in RAY_CENTRES:
+            raise ValueError(f"unknown ray_centres {self.ray_centres!r}; allowed: "
+                             f"{list(RAY_CENTRES)}")
+        if self.grounding not in GROUNDINGS:
+            raise ValueError(f"unknown grounding {self.grounding!r}; allowed: {list(GROUNDINGS)}")
+        unknown = [g for g in self.geometry if g not in GEOMETRIES]
+        if unknown or len(set(self.geometry)) != len(self.geometry):
+            raise ValueError(f"geometry must be distinct names from {list(GEOMETRIES)}, got "
+                             f"{list(self.geometry)!r}")
+        if self.map_frame not in MAP_FRAMES:
+            raise ValueError(f"unknown map_frame {self.map_frame!r}; allowed: {list(MAP_FRAMES)}")
+        for name in ("cameras_per_agent", "pose_hidden"):
+            _positive_int(name, getattr(self, name))
+        if self.n_cameras % self.cameras_per_agent:
+            raise ValueError(f"n_cameras ({self.n_cameras}) must be a multiple of "
+                             f"cameras_per_agent ({self.cameras_per_agent})")
+        for name in ("cell_size", "camera_height"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"{name} must be a positive number of metres, got {v!r}")
+        if isinstance(self.forward_offset, bool) or not isinstance(self.forward_offset,
+                                                                   (int, float)):
+            raise ValueError(f"forward_offset must be a number of metres, got "
+                             f"{self.forward_offset!r}")
+        if len(self.world_map_size) != 2 or any(isinstance(v, bool) or not isinstance(v, int)
+                                                or v < 1 for v in self.world_map_size):
+            raise ValueError(f"world_map_size must be (rows, columns), got "
+                             f"{self.world_map_size!r}")
 
     @property
     def query_size(self) -> tuple[int, int]:
@@ -146,7 +219,7 @@ class HEVCVTConfig:
         unknown = sorted(set(values) - names)
         if unknown:
             raise ValueError(f"unknown HEVCVTConfig fields {unknown}; allowed: {sorted(names)}")
-        return cls(**values)
+        return cls(**{**_SAVED_BEFORE, **values})
 
     def __str__(self) -> str:
         return "HEVCVTConfig " + json.dumps(self.to_dict())
@@ -166,7 +239,14 @@ class SmallCNN(nn.Module):
 
     Attributes:
         channels: ``(channels at stride 8, channels at stride 16)``.
+        strides: ``(8, 16)``.
+        centre_offsets: where the receptive field of feature pixel ``j`` is centred, as
+            ``stride * j + offset`` image pixels: 0 at both taps (every stride-2 3x3
+            convolution pads by one, so output ``j`` is centred on input ``2 j``).
     """
+
+    strides = (8, 16)
+    centre_offsets = (0.0, 0.0)
 
     def __init__(self, width: int = 32):
         super().__init__()
@@ -202,7 +282,14 @@ class EfficientNetBackbone(nn.Module):
 
     Attributes:
         channels: ``(channels at stride 8, channels at stride 16)``.
+        strides: ``(8, 16)``.
+        centre_offsets: ``stride - 1`` at each tap: TensorFlow's "same" padding pads a stride-2
+            convolution of an even input on the far side only, so output ``j`` is centred on
+            input ``2 j + 1`` (derived from the padding rule, not measured).
     """
+
+    strides = (8, 16)
+    centre_offsets = (7.0, 15.0)
 
     def __init__(self, name: str = "efficientnet-b4"):
         super().__init__()
@@ -248,24 +335,33 @@ class EfficientNetBackbone(nn.Module):
 
 
 def ray_directions(intrinsics: torch.Tensor, rotations: torch.Tensor, image_hw: tuple[int, int],
-                   feature_hw: tuple[int, int]) -> torch.Tensor:
-    """The unit direction, in the agent's body frame, of the ray through the centre of every
-    feature-map pixel: ``R K^-1 (u, v, 1)``, normalised.
+                   feature_hw: tuple[int, int], receptive_field: tuple[int, float] | None = None
+                   ) -> torch.Tensor:
+    """The unit direction, in the agent's body frame, of the ray through every feature-map
+    pixel: ``R K^-1 (u, v, 1)``, normalised.
 
     Args:
         intrinsics: ``K``, ``(..., 3, 3)`` in pixels of the image.
         rotations: ``R`` camera to body, ``(..., 3, 3)``.
         image_hw: ``(H, W)`` of the image ``K`` refers to.
         feature_hw: ``(h, w)`` of the feature map.
+        receptive_field: ``(stride, offset)``: pixel ``j`` looks through image pixel
+            ``stride * j + offset``, the centre of its receptive field; ``None``: through the
+            centre of the ``j``-th of ``w`` equal image cells.
 
     Returns:
         ``(..., 3, h, w)`` unit vectors.
     """
     (H, W), (h, w) = image_hw, feature_hw
     device, dtype = intrinsics.device, intrinsics.dtype
-    # the centre of feature cell (i, j) in image pixels (pixel centres at integers)
-    u = (torch.arange(w, device=device, dtype=dtype) + 0.5) * (W / w) - 0.5
-    v = (torch.arange(h, device=device, dtype=dtype) + 0.5) * (H / h) - 0.5
+    # the image pixel each feature pixel (i, j) looks through (pixel centres at integers)
+    if receptive_field is None:
+        u = (torch.arange(w, device=device, dtype=dtype) + 0.5) * (W / w) - 0.5
+        v = (torch.arange(h, device=device, dtype=dtype) + 0.5) * (H / h) - 0.5
+    else:
+        stride, offset = receptive_field
+        u = torch.arange(w, device=device, dtype=dtype) * stride + offset
+        v = torch.arange(h, device=device, dtype=dtype) * stride + offset
     vv, uu = torch.meshgrid(v, u, indexing="ij")
     pixels = torch.stack([uu, vv, torch.ones_like(uu)]).reshape(3, h * w)
     rays = rotations @ torch.linalg.inv(intrinsics) @ pixels  # (..., 3, h*w)
@@ -300,9 +396,22 @@ class CrossViewAttention(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
         self.postnorm = nn.LayerNorm(dim)
         self.conv_blocks = nn.ModuleList(_Bottleneck(dim) for _ in range(2))
+        geometry = config.geometry if config.grounding != "none" else ()
+        # per-head strengths of the geometric biases (softplus of these; 2.0 and 0.5 at start)
+        self.bearing_weight = (nn.Parameter(torch.full((self.heads,), math.log(math.e ** 2 - 1)))
+                               if "bearing" in geometry else None)
+        self.range_weight = (nn.Parameter(torch.full((self.heads,), math.log(math.e ** 0.5 - 1)))
+                             if "range" in geometry else None)
+        if "cvt" in geometry:  # CVT's embeddings: map-frame rays, camera centres, map positions
+            self.ray_map_embed = nn.Linear(3, dim, bias=False)
+            self.centre_embed = nn.Linear(2, dim, bias=False)
+            self.position_embed = nn.Linear(2, dim, bias=False)
+        else:
+            self.ray_map_embed = self.centre_embed = self.position_embed = None
 
     def forward(self, queries: torch.Tensor, features: torch.Tensor, camera_keys: torch.Tensor,
-                rays: torch.Tensor | None, camera_valid: torch.Tensor) -> torch.Tensor:
+                rays: torch.Tensor | None, camera_valid: torch.Tensor,
+                grounding: dict | None = None) -> torch.Tensor:
         """Update the query map from one scale of every camera's features.
 
         Args:
@@ -311,6 +420,11 @@ class CrossViewAttention(nn.Module):
             camera_keys: ``(B, N, dim)``, the per-camera embeddings (of ``R``, and of the slot).
             rays: ``(B, N, 3, h, w)`` ray directions, or ``None`` without the ray embedding.
             camera_valid: bool ``(B, N)``; invalid cameras get no attention.
+            grounding: for a grounded model, this scale's geometry from the cameras' poses:
+                ``bearing`` and ``range`` ``(B, Q, N * h * w)`` (:func:`~hevbook.perception.
+                grounding.attention_geometry`), ``rays_map`` ``(B, N, 3, h * w)``, ``centres``
+                ``(B, N, 2)`` and ``queries_xy`` ``(Q, 2)`` (positions over the map's half
+                extent).
 
         Returns:
             The new queries, ``(B, dim, qh, qw)``.
@@ -322,16 +436,42 @@ class CrossViewAttention(nn.Module):
         if self.ray_embed is not None:
             keys = keys + self.ray_embed(rays.flatten(0, 1))
         keys = keys.view(B, N, dim, h * w) + camera_keys.unsqueeze(-1)
-        keys = keys.permute(0, 1, 3, 2).reshape(B, N * h * w, dim)
+        keys = keys.permute(0, 1, 3, 2)  # (B, N, h*w, dim)
+        cvt = grounding is not None and self.ray_map_embed is not None
+        if cvt:
+            centres = self.centre_embed(grounding["centres"])  # (B, N, dim)
+            keys = (keys + self.ray_map_embed(grounding["rays_map"].transpose(2, 3))
+                    - centres.unsqueeze(2))
+        keys = keys.reshape(B, N * h * w, dim)
         values = self.value_proj(features).view(B, N, dim, h * w)
         values = values.permute(0, 1, 3, 2).reshape(B, N * h * w, dim)
         x = queries.flatten(2).transpose(1, 2)  # (B, Q, dim)
-        q = self.to_q(self.norm_q(x)).view(B, -1, self.heads, self.head_dim).transpose(1, 2)
+        query_in = self.norm_q(x)
+        if cvt:
+            query_in = query_in + self.position_embed(grounding["queries_xy"])
+        q = self.to_q(query_in).view(B, -1, self.heads, self.head_dim).transpose(1, 2)
         k = self.to_k(self.norm_k(keys)).view(B, -1, self.heads, self.head_dim).transpose(1, 2)
         v = self.to_v(self.norm_v(values)).view(B, -1, self.heads, self.head_dim).transpose(1, 2)
         # one softmax over the keys of all cameras; a dead agent's cameras are left out
         mask = camera_valid.repeat_interleave(h * w, dim=1)[:, None, None, :]
-        attended = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        if grounding is None:
+            attended = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        else:
+            logits = (q @ k.transpose(-1, -2)) / math.sqrt(self.head_dim)  # (B, H, Q, N*h*w)
+            if cvt:  # CVT's query of camera n is the map position minus n's centre embedding
+                qc = F.linear(centres, self.to_q.weight).view(B, N, self.heads, self.head_dim)
+                kc = (k.view(B, self.heads, N, h * w, self.head_dim)
+                      * qc.permute(0, 2, 1, 3).unsqueeze(3)).sum(-1)
+                logits = logits - kc.reshape(B, self.heads, 1, N * h * w) / math.sqrt(
+                    self.head_dim)
+            if self.bearing_weight is not None:
+                logits = logits + (F.softplus(self.bearing_weight).view(1, -1, 1, 1)
+                                   * grounding["bearing"].unsqueeze(1))
+            if self.range_weight is not None:
+                logits = logits + (F.softplus(self.range_weight).view(1, -1, 1, 1)
+                                   * grounding["range"].unsqueeze(1))
+            logits = logits.masked_fill(~mask, float("-inf"))
+            attended = torch.softmax(logits, dim=-1) @ v
         attended = attended.transpose(1, 2).reshape(B, -1, self.heads * self.head_dim)
         x = x + self.proj(attended)
         x = x + self.mlp(self.prenorm(x))
@@ -406,9 +546,23 @@ class HEVCVT(nn.Module):
         c1, c2, c3 = config.decoder_channels
         self.decoder = nn.ModuleList([_DecoderBlock(dim, c1, dim), _DecoderBlock(c1, c2, dim),
                                       _DecoderBlock(c2, c3, dim)])
-        self.head = nn.Sequential(nn.Conv2d(c3, c3, 3, padding=1, bias=False),
+        grounded = config.grounding != "none"
+        self.splat = grounded and config.agent_splat
+        self.head = nn.Sequential(nn.Conv2d(c3 + (3 if self.splat else 0), c3, 3, padding=1,
+                                            bias=False),
                                   nn.BatchNorm2d(c3), nn.ReLU(inplace=True),
                                   nn.Conv2d(c3, config.classes, 1))
+        world_half = (config.world_map_size[1] * config.cell_size / 2,
+                      config.world_map_size[0] * config.cell_size / 2)
+        self.pose_head = None
+        if config.grounding == "estimated":
+            self.pose_head = PoseHead(self.backbone.channels[1], _POSE_FEATURES,
+                                      config.cameras_per_agent, world_half,
+                                      hidden=config.pose_hidden)
+        half = (config.map_size[1] * config.cell_size / 2, config.map_size[0] * config.cell_size / 2)
+        self.register_buffer("half_extent", torch.tensor(half), persistent=False)
+        self.register_buffer("queries_xy", query_centres((qh, qw), 8, config.cell_size)
+                             if grounded else torch.zeros(0, 2), persistent=False)
 
     def parameter_count(self) -> int:
         """Trainable parameters.
@@ -419,8 +573,9 @@ class HEVCVT(nn.Module):
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, rotations: torch.Tensor,
-                camera_valid: torch.Tensor | None = None) -> torch.Tensor:
-        """Predict the map's logits from every camera of each sample (no pose anywhere).
+                camera_valid: torch.Tensor | None = None,
+                true_poses: torch.Tensor | None = None) -> torch.Tensor:
+        """Predict the map's logits from every camera of each sample.
 
         Args:
             images: float ``(B, N, 3, H, W)`` in [0, 1].
@@ -428,14 +583,35 @@ class HEVCVT(nn.Module):
             rotations: ``R`` camera to body of each camera, ``(B, N, 3, 3)``.
             camera_valid: bool ``(B, N)``, False for a removed agent's cameras (default all
                 valid).
+            true_poses: ``(B, agents, 3)`` recorded poses in the world map's frame, for a model
+                with ``grounding="true"`` only (the others never take a pose).
 
         Returns:
             Logits ``(B, classes, map_h, map_w)``; the sigmoid gives the probability that a
             cell is occupied by each class.
 
         Raises:
-            ValueError: for inputs of the wrong shape, or a camera count other than the
-                config's ``n_cameras`` while the rig embedding is on.
+            ValueError: for inputs of the wrong shape, a camera count other than the config's
+                ``n_cameras`` while the rig embedding is on, or ``true_poses`` missing for (or
+                given to) a model whose grounding does (or does not) take them.
+        """
+        return self.predict(images, intrinsics, rotations, camera_valid, true_poses)["logits"]
+
+    def predict(self, images: torch.Tensor, intrinsics: torch.Tensor, rotations: torch.Tensor,
+                camera_valid: torch.Tensor | None = None,
+                true_poses: torch.Tensor | None = None) -> dict:
+        """:meth:`forward`, also giving the poses the model grounded its attention in.
+
+        Args:
+            images, intrinsics, rotations, camera_valid, true_poses: as :meth:`forward`.
+
+        Returns:
+            ``{"logits": (B, classes, map_h, map_w), "world_poses": (B, agents, 3) or None}``:
+            the pose head's estimates (``grounding="estimated"``, with their gradient), the
+            given poses (``"true"``) or ``None`` (``"none"``).
+
+        Raises:
+            ValueError: as :meth:`forward`.
         """
         if images.dim() != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (batch, cameras, 3, H, W), got "
@@ -455,17 +631,55 @@ class HEVCVT(nn.Module):
         camera_valid = camera_valid.bool()
         # a sample with no live camera would have nothing to attend to: let it attend to all
         camera_valid = camera_valid | ~camera_valid.any(dim=1, keepdim=True)
+        config = self.config
+        cpa = config.cameras_per_agent
+        if config.grounding == "true":
+            if true_poses is None or tuple(true_poses.shape) != (B, N // cpa, 3):
+                raise ValueError(f"a model with grounding='true' needs true_poses of shape "
+                                 f"({B}, {N // cpa}, 3), got "
+                                 f"{None if true_poses is None else tuple(true_poses.shape)}")
+        elif true_poses is not None:
+            raise ValueError(f"true_poses given to a model with grounding="
+                             f"{config.grounding!r}; only grounding='true' takes a pose")
         features = self.backbone(images.flatten(0, 1))
         camera_keys = self.camera_embed(rotations.flatten(-2))  # (B, N, dim)
         if self.rig_embed is not None:
             camera_keys = camera_keys + self.rig_embed
+        world_poses = None
+        if config.grounding == "estimated":
+            world_poses = self.pose_head(
+                F.adaptive_avg_pool2d(features[1], _POSE_FEATURES), B)
+        elif config.grounding == "true":
+            world_poses = true_poses.to(images.dtype)
+        map_poses = alive = None
+        if world_poses is not None:  # the attention's geometry follows the poses, not their loss
+            alive = agent_alive(camera_valid, cpa)
+            map_poses = to_map_frame(world_poses.detach(), reference_agents(camera_valid, cpa),
+                                     config.map_frame, config.forward_offset)
+            cams = camera_poses(map_poses, cpa)
         x = self.map_embedding.expand(B, *self.map_embedding.shape)
-        for cross_view, feats in zip(self.cross_views, features):
+        for cross_view, feats, stride, offset in zip(self.cross_views, features,
+                                                     self.backbone.strides,
+                                                     self.backbone.centre_offsets):
             rays = None
-            if self.config.ray_embedding:
-                rays = ray_directions(intrinsics, rotations, (H, W), tuple(feats.shape[-2:]))
-            x = cross_view(x, feats, camera_keys, rays, camera_valid)
+            if config.ray_embedding or map_poses is not None:
+                rays = ray_directions(intrinsics, rotations, (H, W), tuple(feats.shape[-2:]),
+                                      (stride, offset) if config.ray_centres == "receptive_field"
+                                      else None)
+            grounding = None
+            if map_poses is not None:
+                rays_map = map_rays(rays, cams)
+                bearing, rng = attention_geometry(self.queries_xy, cams, rays_map,
+                                                  config.camera_height, config.cell_size * 4)
+                grounding = {"bearing": bearing, "range": rng, "rays_map": rays_map,
+                             "centres": cams[..., :2] / self.half_extent,
+                             "queries_xy": self.queries_xy / self.half_extent}
+            x = cross_view(x, feats, camera_keys, rays if config.ray_embedding else None,
+                           camera_valid, grounding)
         encoded, y = x, x
         for block in self.decoder:
             y = block(y, encoded)
-        return self.head(y)
+        if self.splat:
+            y = torch.cat([y, agent_splat(map_poses, alive, config.map_size, config.cell_size)],
+                          dim=1)
+        return {"logits": self.head(y), "world_poses": world_poses}

@@ -39,6 +39,7 @@ from ..data.dataset import DatasetShuffleSampler
 from ..data.format import TARGET_FRAMES, write_atomic
 from .losses import sigmoid_focal_loss
 from .metrics import THRESHOLDS, IoUMeter
+from .grounding import agent_alive, pose_errors, pose_loss
 from .model import HEVCVT, HEVCVTConfig
 
 #: the files of a run directory.
@@ -51,7 +52,8 @@ LOSS_CELLS = ("all", "visible")
 #: the orders of the training samples: a few shards at a time, or the whole dataset at once.
 SAMPLERS = ("shard_grouped", "shuffle")
 #: fields added after the first runs were saved, with the value an older ``config.json`` means.
-_LATER_FIELDS = {"loss_cells": "all", "sampler": "shard_grouped", "flip_east_west": 0.0}
+_LATER_FIELDS = {"loss_cells": "all", "sampler": "shard_grouped", "flip_east_west": 0.0,
+                 "pose_weight": 1.0}
 
 
 @dataclass
@@ -89,8 +91,11 @@ class PerceptionTrainConfig:
             across the whole dataset, which is then held in memory).
         flip_east_west: the probability of training on a sample's east-west mirror
             (:func:`hevbook.data.augment.flip_east_west`), in [0, 1); 0: never.
-        model: the model's sizes; ``classes``, ``map_size`` and ``n_cameras`` are taken from the
-            dataset.
+        pose_weight: the weight of the pose head's loss
+            (:func:`~hevbook.perception.grounding.pose_loss`) beside the map's, for a model
+            with ``grounding="estimated"``.
+        model: the model's sizes; ``classes``, ``map_size``, ``n_cameras`` and the map's and
+            rig's geometry are taken from the dataset.
     """
 
     data: str
@@ -116,6 +121,7 @@ class PerceptionTrainConfig:
     loss_cells: str = "all"
     sampler: str = "shard_grouped"
     flip_east_west: float = 0.0
+    pose_weight: float = 1.0
     model: HEVCVTConfig = field(default_factory=HEVCVTConfig)
 
     def __post_init__(self):
@@ -130,7 +136,7 @@ class PerceptionTrainConfig:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        for name in ("lr", "div_factor", "final_div_factor", "grad_clip"):
+        for name in ("lr", "div_factor", "final_div_factor", "grad_clip", "pose_weight"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
@@ -235,12 +241,14 @@ def collate(items: list[dict]) -> dict:
     Returns:
         ``images`` ``(B, N, 3, H, W)``, ``intrinsics``, ``rotations`` ``(B, N, 3, 3)``,
         ``camera_valid`` ``(B, N)``, ``target`` ``(B, classes, h, w)``, ``episode`` and
-        ``step`` as int64 ``(B,)``, and ``visible`` bool ``(B, h, w)`` where every item has it.
+        ``step`` as int64 ``(B,)``, and ``visible`` bool ``(B, h, w)`` and ``world_poses``
+        ``(B, agents, 3)`` where every item has them.
     """
     batch = {k: torch.stack([it[k] for it in items])
              for k in ("images", "intrinsics", "rotations", "camera_valid", "target")}
-    if items and all("visible" in it for it in items):
-        batch["visible"] = torch.stack([it["visible"] for it in items])
+    for key in ("visible", "world_poses"):
+        if items and all(key in it for it in items):
+            batch[key] = torch.stack([it[key] for it in items])
     for k in ("episode", "step"):
         batch[k] = torch.tensor([it[k] for it in items], dtype=torch.int64)
     return batch
@@ -249,17 +257,25 @@ def collate(items: list[dict]) -> dict:
 def model_probabilities(model: HEVCVT):
     """A predictor for :func:`evaluate`: the sigmoid of ``model``'s logits.
 
+    Only a model with ``grounding="true"`` (the true-pose ceiling) is given the batch's
+    recorded ``world_poses``; every other model sees images, ``K``, ``R`` and which cameras
+    are live, nothing else.
+
     Args:
         model: an :class:`~hevbook.perception.model.HEVCVT` (put in eval mode by :func:`evaluate`).
 
     Returns:
-        ``predict(batch) -> probabilities``.
+        ``predict(batch) -> probabilities``; after each call ``predict.world_poses`` holds the
+        poses the model grounded its attention in (``None`` for the paper's variant).
     """
     def predict(batch):
         b = to_device(batch, next(model.parameters()).device)
-        return torch.sigmoid(model(b["images"], b["intrinsics"], b["rotations"],
-                                   b["camera_valid"]))
+        out = model.predict(b["images"], b["intrinsics"], b["rotations"], b["camera_valid"],
+                            b["world_poses"] if model.config.grounding == "true" else None)
+        predict.world_poses = out["world_poses"]
+        return torch.sigmoid(out["logits"])
     predict.model = model
+    predict.world_poses = None
     return predict
 
 
@@ -285,7 +301,10 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
 
     Returns:
         :meth:`IoUMeter.compute <hevbook.perception.metrics.IoUMeter.compute>`'s dict, plus
-        ``"samples"`` (and the ``visible/`` keys).
+        ``"samples"`` (and the ``visible/`` keys), and for a model that estimates its poses,
+        on a dataset opened with ``include_poses=True``, the pose head's error over the live
+        agents: ``pose/metres`` and ``pose/degrees`` (medians), ``pose/metres_mean`` and
+        ``pose/within_cell`` (the share placed within one map cell).
 
     Raises:
         ValueError: for no samples, a bad batch size, or ``visible_cells`` on a dataset without
@@ -309,6 +328,7 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
     meter = IoUMeter(dataset.manifest["classes"], thresholds, class_thresholds)
     seen = IoUMeter(dataset.manifest["classes"], thresholds, class_thresholds) \
         if visible_cells else None
+    metres, degrees = [], []
     try:
         with torch.no_grad():
             for start in tqdm(range(0, len(indices), batch_size), desc="validate",
@@ -316,6 +336,13 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
                 batch = collate([dataset[i] for i in indices[start:start + batch_size]])
                 probabilities = predictor(batch)
                 meter.update(probabilities, batch["target"])
+                estimated = getattr(predictor, "world_poses", None)
+                if (model is not None and model.config.grounding == "estimated"
+                        and estimated is not None and "world_poses" in batch):
+                    alive = agent_alive(batch["camera_valid"], model.config.cameras_per_agent)
+                    m, d = pose_errors(estimated.cpu(), batch["world_poses"], alive)
+                    metres.append(m)
+                    degrees.append(d)
                 if seen is not None:
                     seen.update(probabilities, batch["target"], batch["visible"])
     finally:
@@ -323,6 +350,12 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
             model.train(was_training)
     out = meter.compute()
     out["samples"] = len(indices)
+    if metres:
+        m, d = torch.cat(metres), torch.cat(degrees)
+        out.update({"pose/metres": float(m.median()), "pose/metres_mean": float(m.mean()),
+                    "pose/degrees": float(d.median()),
+                    "pose/within_cell": float((m <= dataset.manifest["gt_cell_size"]).float()
+                                              .mean())})
     if seen is not None:
         out.update({f"visible/{k}": v for k, v in seen.compute().items()})
     return out
@@ -347,10 +380,35 @@ def build_model(config: PerceptionTrainConfig, manifest: dict) -> HEVCVT:
     Returns:
         A freshly initialised :class:`~hevbook.perception.model.HEVCVT`.
     """
-    config.model = dataclasses.replace(
-        config.model, classes=len(manifest["classes"]),
-        map_size=tuple(manifest["grid_shapes"][config.target]), n_cameras=manifest["n_cameras"])
+    config.model = dataclasses.replace(config.model, **dataset_geometry(manifest, config.target))
     return HEVCVT(config.model)
+
+
+def dataset_geometry(manifest: dict, target: str) -> dict:
+    """The :class:`~hevbook.perception.model.HEVCVTConfig` fields a dataset fixes for a target
+    frame: classes, map size, cameras, and the map's and rig's geometry.
+
+    Args:
+        manifest: the dataset's manifest.
+        target: ``"world"``, ``"ego"`` or ``"ego_forward"``.
+
+    Returns:
+        Field name -> value.
+    """
+    from ..envs import make_env
+
+    env = make_env(manifest["env"], **manifest["env_options"])
+    try:
+        forward_offset = float(env.ground_truth_sensor(target).forward_offset)
+        height = float(env.options["camera_height"])
+    finally:
+        env.close()
+    return dict(classes=len(manifest["classes"]),
+                map_size=tuple(manifest["grid_shapes"][target]),
+                n_cameras=manifest["n_cameras"], cameras_per_agent=manifest["cameras_per_agent"],
+                cell_size=float(manifest["gt_cell_size"]),
+                world_map_size=tuple(manifest["grid_shapes"]["world"]),
+                camera_height=height, map_frame=target, forward_offset=forward_offset)
 
 
 def load_model(run_dir: str, file: str = MODEL_NAME) -> HEVCVT:
@@ -422,7 +480,8 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
         raise ValueError(f"{out} already holds a run ({CONFIG_NAME} is there); pass --resume "
                          f"to continue it, or choose another --out")
     dataset = open_dataset(config.data, target=config.target,
-                           cache_shards=None if config.sampler == "shuffle" else 2)
+                           cache_shards=None if config.sampler == "shuffle" else 2,
+                           include_poses=config.model.grounding != "none")
     if config.loss_cells == "visible":
         dataset.require_visibility("loss_cells='visible'")
     train_idx, val_idx = split_by_episode(dataset, config.val_fraction, seed=config.seed)
@@ -484,8 +543,10 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
             history["validation"].append(metrics)
             per_class = " ".join(f"{c} {metrics[f'iou@0.4/{c}']:.3f}"
                                  for c in dataset.manifest["classes"])
+            pose = (f", pose error {metrics['pose/metres']:.2f} m {metrics['pose/degrees']:.1f} "
+                    f"deg (medians)" if "pose/metres" in metrics else "")
             log(f"step {step} (epoch {step / spe:.2f}): val IoU@0.4 {metrics['iou@0.4']:.3f} "
-                f"({per_class}), IoU@0.5 {metrics['iou@0.5']:.3f}")
+                f"({per_class}), IoU@0.5 {metrics['iou@0.5']:.3f}{pose}")
             return metrics
 
         model.train()
@@ -521,12 +582,19 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
                     t0 = time.perf_counter()
                     batch = to_device(collate([training_item(i, epoch) for i in order[
                         b * config.batch_size:(b + 1) * config.batch_size]]), device)
-                    logits = model(batch["images"], batch["intrinsics"], batch["rotations"],
-                                   batch["camera_valid"])
+                    grounding = config.model.grounding
+                    prediction = model.predict(batch["images"], batch["intrinsics"], batch["rotations"],
+                                        batch["camera_valid"],
+                                        batch["world_poses"] if grounding == "true" else None)
                     loss = sigmoid_focal_loss(
-                        logits, batch["target"], config.focal_gamma, config.focal_alpha,
+                        prediction["logits"], batch["target"], config.focal_gamma, config.focal_alpha,
                         mask=batch["visible"].unsqueeze(1) if config.loss_cells == "visible"
                         else None)
+                    if grounding == "estimated":
+                        loss = loss + config.pose_weight * pose_loss(
+                            prediction["world_poses"], batch["world_poses"],
+                            agent_alive(batch["camera_valid"], config.model.cameras_per_agent),
+                            dataset.manifest["gt_cell_size"])
                     if not torch.isfinite(loss):
                         raise FloatingPointError(f"loss became {loss.item()} at step {step}")
                     optimizer.zero_grad(set_to_none=True)
