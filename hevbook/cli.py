@@ -99,7 +99,10 @@ def _cmd_collect(args) -> int:
     manifest = record_dataset(args.env, args.episodes, args.out, policy=args.policy,
                               seed=args.seed, resume=args.resume,
                               samples_per_shard=args.samples_per_shard, env_options=options,
-                              frame=args.frame, progress=not args.no_progress)
+                              frame=args.frame, progress=not args.no_progress,
+                              episode_steps=args.episode_steps, visibility=args.visibility,
+                              visibility_range=args.visibility_range,
+                              visibility_occlusion=args.occlusion)
     state = "complete" if manifest["complete"] else "incomplete"
     print(f"collect {args.env}: {manifest['samples']} samples, {manifest['episodes_recorded']} "
           f"episodes, {len(manifest['shards'])} shards ({state}) in {args.out}")
@@ -114,16 +117,21 @@ def _cmd_train_perception(args) -> int:
 
     profile = get_profile()
     alpha = None if str(args.focal_alpha).lower() == "none" else float(args.focal_alpha)
+    geometry = tuple(name.strip() for name in args.geometry.split(",") if name.strip())
     model = HEVCVTConfig(backbone=args.backbone or profile.perception_backbone,
                          cnn_width=args.width, dim=args.dim,
                          rig_embedding=not args.no_rig_embedding,
-                         ray_embedding=not args.no_ray_embedding)
+                         ray_embedding=not args.no_ray_embedding, grounding=args.grounding,
+                         geometry=geometry, agent_splat=not args.no_agent_splat,
+                         ray_centres=args.ray_centres)
     config = PerceptionTrainConfig(
         data=args.data, target=args.target, out=args.out,
         steps=args.steps if args.steps is not None else profile.perception_steps,
         batch_size=args.batch_size, lr=args.lr, focal_alpha=alpha, val_fraction=args.val_fraction,
         seed=args.seed, threads=args.threads, device=args.device,
-        checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes, model=model)
+        checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes,
+        loss_cells=args.loss_cells, sampler=args.sampler, flip_east_west=args.flip_east_west,
+        pose_weight=args.pose_weight, model=model)
     if args.resume:  # a resumed run keeps its saved config; only these may change
         import json
         import os
@@ -491,6 +499,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="also write the results to this JSON file")
     p.set_defaults(func=_cmd_bench)
     from .data.recorder import DEFAULT_SAMPLES_PER_SHARD
+    from .perception.grounding import GEOMETRIES, GROUNDINGS
+    from .perception.model import RAY_CENTRES
+    from .perception.train import LOSS_CELLS, SAMPLERS
     p = sub.add_parser("collect", help="record a perception dataset (camera images + ground truth)",
                        description="Play a team and record every agent's camera images with "
                        "the ground-truth grids in the three frames, in shards of whole episodes. "
@@ -516,13 +527,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="OPTION=VALUE",
                    help="any other env option, VALUE as JSON (repeatable), e.g. --set "
                    "rotate_arena=false")
+    p.add_argument("--episode-steps", type=int, default=None, metavar="N",
+                   help="record only the first N decisions of each episode (default: all)")
+    p.add_argument("--visibility", action="store_true",
+                   help="also store each sample's per-cell visibility masks, one per frame")
+    p.add_argument("--visibility-range", type=float, default=None, metavar="M",
+                   help="with --visibility, cells farther than M metres from every camera "
+                   "count as unseen (default: no limit)")
+    p.add_argument("--occlusion", action="store_true",
+                   help="with --visibility, a cell also needs a clear line of sight past the "
+                   "walls and objects")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_collect)
     p = sub.add_parser("train-perception", help="train HEV-CVT on a recorded perception dataset",
                        description="Train the Herd's Eye View Cross-View Transformer to predict "
-                       "the map in one frame from every agent's camera images, K and R (never a "
-                       "pose). Writes config.json, checkpoint.pt, model.pt, history.json and "
-                       "metrics.json to --out; --resume continues an interrupted run.  Example: "
+                       "the map in one frame from every agent's camera images, K and R (a pose "
+                       "only with --grounding true, the ceiling). Writes config.json, "
+                       "checkpoint.pt, model.pt, history.json and metrics.json to --out; "
+                       "--resume continues an interrupted run.  Example: "
                        "hevbook train-perception --data data/push_block --target world --out "
                        "runs/hev_world --steps 4000")
     p.add_argument("--data", required=True, help="the dataset directory (hevbook collect --out)")
@@ -547,6 +569,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave out the embedding of each camera's slot in the rig")
     p.add_argument("--no-ray-embedding", action="store_true",
                    help="leave out the embedding of the pixels' ray directions (from K and R)")
+    p.add_argument("--ray-centres", choices=list(RAY_CENTRES), default="receptive_field",
+                   help="where a feature pixel's ray passes through its image: the centre of "
+                   "its receptive field or of its grid cell (default receptive_field)")
+    p.add_argument("--grounding", choices=list(GROUNDINGS), default="none",
+                   help="the pose that grounds the attention: none (the paper's), estimated "
+                   "(a pose head on the agent's own cameras) or true (given; default none)")
+    p.add_argument("--geometry", default="bearing,range", metavar="FORMS",
+                   help="with grounding, the comma-separated forms fed into the attention, of "
+                   f"{','.join(GEOMETRIES)} (default bearing,range)")
+    p.add_argument("--no-agent-splat", action="store_true",
+                   help="with grounding, do not draw each agent's pose into the head's input")
+    p.add_argument("--pose-weight", type=float, default=1.0,
+                   help="weight of the pose head's loss beside the map's (default 1.0)")
+    p.add_argument("--loss-cells", choices=list(LOSS_CELLS), default="all",
+                   help="the cells the map's loss counts: all, or only those a live camera "
+                   "sees (needs collect --visibility; default all)")
+    p.add_argument("--sampler", choices=list(SAMPLERS), default="shard_grouped",
+                   help="training order: a few shards at a time, or the whole dataset shuffled "
+                   "in memory (default shard_grouped)")
+    p.add_argument("--flip-east-west", type=float, default=0.0, metavar="P",
+                   help="probability of training on a sample's east-west mirror, in [0, 1) "
+                   "(default 0)")
     p.add_argument("--val-fraction", type=float, default=0.1,
                    help="share of episodes held out for validation (default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="initialisation, split and order seed")

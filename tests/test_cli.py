@@ -81,3 +81,36 @@ def test_train_resume_and_evaluate(tmp_path, capsys):
     assert main(["train", "--env", "push_block", "--steps", "10", "--out", str(tmp_path / "y"),
                  "--set", "horizn=3"]) == 2
     assert "unknown MA-POCA settings ['horizn']" in capsys.readouterr().err
+
+
+def test_collect_and_train_perception_take_the_grounding_flags(tmp_path, capsys,
+                                                               one_torch_thread):
+    data = str(tmp_path / "d")
+    assert main(["collect", "--env", "push_block", "--episodes", "2", "--out", data,
+                 "--occlusion", "--no-progress"]) == 2
+    assert "visibility" in capsys.readouterr().err  # record_dataset's own refusal
+    assert main(["collect", "--env", "push_block", "--episodes", "2", "--out", data,
+                 "--visibility-range", "6", "--no-progress"]) == 2
+    assert "visibility_range or visibility_occlusion" in capsys.readouterr().err
+    assert main(["collect", "--env", "push_block", "--episodes", "2", "--out", data,
+                 "--episode-steps", "3", "--visibility", "--visibility-range", "6",
+                 "--occlusion", "--no-progress"]) == 0
+    assert "6 samples, 2 episodes" in capsys.readouterr().out
+    manifest = json.loads((tmp_path / "d" / "manifest.json").read_text())
+    assert manifest["samples"] == 6
+    out = tmp_path / "run"
+    assert main(["train-perception", "--data", data, "--out", str(out), "--steps", "2",
+                 "--batch-size", "2", "--width", "8", "--dim", "32", "--val-fraction", "0.5",
+                 "--grounding", "estimated", "--geometry", "bearing,cvt", "--no-agent-splat",
+                 "--pose-weight", "0.5", "--loss-cells", "visible", "--sampler", "shuffle",
+                 "--flip-east-west", "0.25", "--ray-centres", "cell", "--no-progress"]) == 0
+    saved = json.loads((out / "config.json").read_text())["train"]
+    assert (saved["loss_cells"], saved["sampler"], saved["flip_east_west"],
+            saved["pose_weight"]) == ("visible", "shuffle", 0.25, 0.5)
+    model = saved["model"]
+    assert (model["grounding"], model["geometry"], model["agent_splat"],
+            model["ray_centres"]) == ("estimated", ["bearing", "cvt"], False, "cell")
+    assert "pose/metres" in json.loads((out / "metrics.json").read_text())["validation"]
+    assert main(["train-perception", "--data", data, "--out", str(tmp_path / "bad"),
+                 "--grounding", "estimated", "--geometry", "bearing,slope"]) == 2
+    assert "'slope'" in capsys.readouterr().err
