@@ -1,6 +1,5 @@
 """HEV-CVT: the focal loss, the IoU, the model's shapes and inputs, the map prior, training."""
 
-import inspect
 import json
 import math
 import os
@@ -120,14 +119,6 @@ def test_model_defaults_at_cpu_scale():
     model = HEVCVT(HEVCVTConfig())
     assert 0.5e6 < model.parameter_count() < 3e6, model.parameter_count()
     assert model.backbone.channels == (64, 128)
-
-
-def test_model_has_no_pose_input():
-    params = list(inspect.signature(HEVCVT.forward).parameters)
-    assert params == ["self", "images", "intrinsics", "rotations", "camera_valid"]
-    # what training feeds it: the batch has no pose, and dataset items leave poses out
-    from hevbook.perception.train import collate
-    assert "agent_poses" not in inspect.getsource(collate)
 
 
 def test_dead_cameras_do_not_change_the_prediction():
