@@ -104,8 +104,9 @@ def test_configs_saved_before_the_ray_centres_mean_cell_centres():
     values = HEVCVTConfig(**TINY).to_dict()
     assert values.pop("ray_centres") == "receptive_field"  # the default of a new model
     assert HEVCVTConfig.from_dict(values).ray_centres == "cell"
-    shipped = load_model("book/checkpoints/perception/push_block_world")
-    assert shipped.config.ray_centres == "cell" and shipped.config.grounding == "none"
+    for name in ("push_block_world", "push_block_ego"):  # shipped before the grounding
+        shipped = load_model(f"book/checkpoints/perception/{name}")
+        assert shipped.config.ray_centres == "cell" and shipped.config.grounding == "none"
 
 
 # -- the frames ---------------------------------------------------------------------------------
@@ -255,6 +256,36 @@ def test_small_cnn_features_are_centred_on_stride_times_their_index(tap, stride,
     outside[r - 50:r + 51, c - 50:c + 51] = 0
     assert not outside.any()
     assert torch.allclose(window, window.flip(0)) and torch.allclose(window, window.flip(1))
+
+
+@pytest.mark.parametrize("size", [(384, 384), (376, 392)])
+def test_efficientnet_features_are_centred_on_stride_times_their_index_plus_offset(size):
+    """EfficientNet's receptive fields sit :attr:`EfficientNetBackbone.centre_offsets` past
+    ``stride * j``, also for an input whose stride-8 map has an odd size: the
+    ``from_name`` network pads with the padding computed for its own image size (224 for
+    b0), so its centres do not move with the input's parity. Measured as the middle of the
+    gradient's support, with the squeeze-and-excitation gates (which pool the whole image)
+    switched off."""
+    from hevbook.perception.model import EfficientNetBackbone
+
+    torch.manual_seed(0)
+    net = EfficientNetBackbone("efficientnet-b0").eval()
+    for block in net.blocks:
+        block.has_se = False
+    image = torch.ones(1, 3, *size, requires_grad=True)
+    features = net(image)
+    for tap, (stride, offset) in enumerate(zip(net.strides, net.centre_offsets)):
+        image.grad = None
+        h, w = features[tap].shape[-2:]
+        i, j = h // 2, w // 2
+        features[tap][0, :, i, j].sum().backward(retain_graph=True)
+        seen = image.grad[0].abs().sum(0) > 0
+        rows = torch.nonzero(seen.any(1)).flatten()
+        cols = torch.nonzero(seen.any(0)).flatten()
+        assert rows.min() > 0 and cols.min() > 0  # interior: clear of the borders
+        assert rows.max() < size[0] - 1 and cols.max() < size[1] - 1
+        assert (rows.min() + rows.max()).item() / 2 == stride * i + offset
+        assert (cols.min() + cols.max()).item() / 2 == stride * j + offset
 
 
 def test_receptive_field_rays_pass_through_stride_times_the_index():
