@@ -1,5 +1,6 @@
 """The experiment grids, their runner and their tables."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -11,7 +12,7 @@ import pytest
 from hevbook import experiments
 from hevbook.cli import main
 from hevbook.experiments import tables
-from hevbook.experiments.grid import ENV_ORDER, LOOP_ENVS
+from hevbook.experiments.grid import ENV_ORDER, LOOP_ENVS, grounded_grid
 from hevbook.experiments.runner import _team_complete, execute_marl
 
 
@@ -22,16 +23,26 @@ def test_grids_list_every_cell_once_push_block_first_seed_by_seed(profile):
     # one model per env of the loop
     assert len({r.perception.id for r in loop}) == len(LOOP_ENVS[profile])
     assert all("shaping" not in r.perception.dataset.options for r in loop)
-    for kind in ("perception", "marl"):
-        runs = experiments.grid(kind, profile)
+    grounded = grounded_grid(profile)
+    assert experiments.grid("perception", profile)[-len(grounded):] == grounded
+    for kind in ("perception", "grounded", "marl"):
+        runs = (grounded if kind == "grounded" else
+                [r for r in experiments.grid(kind, profile) if r not in grounded])
+        if kind == "grounded":  # one id per cell across both perception grids
+            every = [r.id for r in experiments.grid("perception", profile)]
+            assert len(every) == len(set(every))
         ids = [r.id for r in runs]
         assert len(ids) == len(set(ids))
         envs = [r.env for r in runs]
         assert envs == sorted(envs, key=ENV_ORDER.index)  # Push Block, Dungeon Escape, Planar
         for env in ENV_ORDER:
-            seeds = [r.seed for r in runs if r.env == env]
-            assert seeds == sorted(seeds)  # seed 0 of every cell before seed 1
-            frames = {r.target if kind == "perception" else r.frame for r in runs if r.env == env}
+            # seed 0 of every cell before seed 1 (in the grounded grid, of every dataset)
+            for cell in {r.dataset.name if kind == "grounded" else env
+                         for r in runs if r.env == env}:
+                seeds = [r.seed for r in runs if r.env == env and (
+                    kind != "grounded" or r.dataset.name == cell)]
+                assert seeds == sorted(seeds)
+            frames = {r.frame if kind == "marl" else r.target for r in runs if r.env == env}
             assert frames == set(experiments.FRAMES)
     if profile != "ci":  # enough seeds for an interval
         assert len({r.seed for r in experiments.grid("marl", profile)}) >= 5
@@ -53,9 +64,14 @@ def test_the_grids_hold_the_settings_the_tables_need():
         f"marl/push_block-fixed/world/seed{k}" for k in range(5)}
     paper = experiments.grid("marl", "paper")
     assert all(r.preset is None for r in paper) and min(r.steps for r in paper) >= 15_000_000
-    # the estimate from measured run times: over the 20 CPU-hours planned, by at most a quarter
+    # the estimate from measured run times: the first grids over the 20 CPU-hours planned, by
+    # at most a quarter; the grounded grid counted apart (its steps are not settled yet)
     cost = experiments.grid_cost("book")
-    assert cost["total_cpu_hours"] <= 1.25 * experiments.BOOK_BUDGET_CPU_HOURS
+    assert cost["total_cpu_hours"] - cost["cpu_hours"]["grounded"] <= \
+        1.25 * experiments.BOOK_BUDGET_CPU_HOURS
+    assert cost["runs"]["grounded"] == len(grounded_grid("book"))
+    assert cost["cpu_hours"]["grounded"] == pytest.approx(
+        sum(map(experiments.training_cost, grounded_grid("book"))) / 3600)
     assert cost["cpu_hours"]["marl"] == pytest.approx(
         sum(map(experiments.training_cost, marl)) / 3600)
     pb, pc = (next(r for r in perception if r.env == e and r.steps == 3000)
@@ -76,7 +92,10 @@ def test_every_run_of_every_grid_makes_its_env(profile):
         r.perception.dataset for r in experiments.grid("loop", profile)]
     for spec in specs:
         env = hevbook.make_env(spec.env, **spec.record_options())
-        assert env.max_steps == spec.max_steps
+        # a short-episode recording keeps the env's own limit and records episode_steps of it
+        assert env.max_steps == (spec.max_steps if spec.max_steps is not None
+                                 else env.OPTIONS["max_steps"].default)
+        assert spec.decisions <= env.max_steps
 
 
 def test_bad_grid_requests_say_what_is_allowed():
@@ -221,6 +240,152 @@ def test_a_perception_run_records_trains_and_scores_against_both_baselines(tmp_p
     assert experiments.runner.write_missing_examples("ci", work, results) == []
     with pytest.raises(ValueError, match="at least 3 validation samples"):
         examples.example_indices([1, 2])
+
+
+def test_the_grounded_grid_answers_its_question_first_and_leaves_the_old_ids_alone():
+    book = experiments.grid("perception", "book")
+    ids = [r.id for r in book]
+    # the first grid's ids and stored results are untouched
+    assert ids[:2] == ["perception/push_block-fixed/world/seed0",
+                       "perception/push_block-fixed/ego/seed0"]
+    assert "perception/planar_construction/ego_forward/seed2" in ids
+    stored = os.path.join(os.path.dirname(__file__), "..", "results", "experiments", "book")
+    for run_id in ("perception/push_block-fixed/world/seed0",
+                   "perception/dungeon_escape/ego/seed1"):
+        if os.path.isfile(os.path.join(stored, run_id + ".json")):  # a checkout with results
+            assert experiments.read_result(stored, experiments.find_run(
+                "perception", "book", run_id)) is not None
+    old = experiments.find_run("perception", "book", "perception/push_block-fixed/world/seed0")
+    assert set(old.to_dict()) == {"profile", "dataset", "target", "seed", "steps", "batch_size",
+                                  "backbone", "heldout", "kind", "id"}
+    assert set(old.dataset.to_dict()) == {"name", "env", "options", "episodes", "max_steps",
+                                          "seed", "image_size"}
+    loop = experiments.grid("loop", "book")[0].to_dict()["perception"]
+    assert "grounding" not in loop and "id" not in loop and "episode_steps" not in loop["dataset"]
+    # the grounded grid: Push Block fixed, world and ego, then the ablations, then ego_forward
+    grounded = grounded_grid("book")
+    assert [r.id for r in grounded[:6]] == [
+        "perception/push_block-fixed-short/world/grounded/seed0",
+        "perception/push_block-fixed-short/ego/grounded/seed0",
+        "perception/push_block-fixed-short/world/seed0",
+        "perception/push_block-fixed-short/world/true-pose/seed0",
+        "perception/push_block-fixed-short/ego_forward/grounded/seed0",
+        "perception/push_block-fixed-short/world/grounded/seed1"]
+    first = grounded[0]
+    assert (first.grounding, first.geometry, first.steps, first.batch_size) == (
+        "estimated", ("bearing", "range"), 6000, 8)
+    assert dict(first.settings) == {"sampler": "shuffle", "flip_east_west": 0.5}
+    assert [r.grounding for r in grounded[2:4]] == ["none", "true"]
+    assert all(r.settings == first.settings for r in grounded[:5])  # they differ in grounding
+    # the lead's recordings of Push Block fixed are these specs, exactly
+    spec, report = first.dataset, first.report
+    assert (spec.name, spec.env, spec.record_options(), spec.episodes, spec.seed,
+            spec.image_size, spec.episode_steps, spec.visibility, spec.occlusion) == (
+        "push_block-fixed-short", "push_block", {"rotate_arena": False}, 2000, 10_000,
+        (120, 56), 10, True, True)
+    assert (report.name, report.episodes, report.seed, report.record_options()) == (
+        "push_block-fixed-short-report", 400, 70_000, {"rotate_arena": False})
+    # every dataset's episode seeds apart from every report set's
+    specs = experiments.datasets("book")
+    reports = [d for n, d in specs.items() if n.endswith("-report") or "heldout-colours-short" in n]
+    for r in reports:
+        for n, d in specs.items():
+            if d is not r:
+                assert r.seed + r.episodes <= d.seed or d.seed + d.episodes <= r.seed, (r, n)
+    # no east-west flip where a mirrored scene is not one the env draws
+    dungeon = [r for r in grounded if r.env == "dungeon_escape"]
+    assert {r.dataset.options["rotate_arena"] for r in dungeon} == {False, True}
+    assert all("flip_east_west" not in dict(r.settings) for r in dungeon)
+    planar = [r for r in grounded if r.env == "planar_construction"]
+    assert all(r.heldout.name == "planar_construction-heldout-colours-short" for r in planar)
+    assert planar[0].heldout.options["color_hues"] == [300.0, 360.0]
+    assert len(grounded) == 3 * 5 + 4 * 3 * 3  # PB fixed: 5 a seed; 4 more rows, 3 frames x 3
+    with pytest.raises(ValueError, match="unknown grounding 'gps'"):
+        experiments.PerceptionRun("ci", spec, "world", 0, 4, grounding="gps")
+    with pytest.raises(ValueError, match="needs episode_steps"):
+        experiments.DatasetSpec("x", "push_block", {}, 2, None, 0, (120, 56))
+
+
+def _grounded_copy(result, target, seed, scale, grounding="estimated"):
+    """A copy of a grounded result for another frame and seed, its model's scores scaled."""
+    import copy
+
+    r = copy.deepcopy(result)
+    r["run"].update(target=target, seed=seed, grounding=grounding)
+    for cells in r["report"]["cells"]:
+        block = r["report"]["model"][cells]
+        for key in [k for k in block if k.startswith("iou@")]:
+            block[key] = None if block[key] is None else min(1.0, scale * (1 + 0.01 * seed))
+        prior = r["report"]["prior"][cells]
+        for key in [k for k in prior if k.startswith("iou@")]:
+            prior[key] = 0.1 + 0.01 * seed
+    if grounding != "estimated":
+        r["report"]["pose"] = None
+    return r
+
+
+def test_a_grounded_run_is_scored_by_one_rule_beside_its_baselines(tmp_path):
+    from hevbook.experiments.runner import check_dataset_matches
+
+    work, results = str(tmp_path / "work"), str(tmp_path / "results")
+    run_id = "perception/push_block-fixed-short/world/grounded/seed0"
+    out = experiments.execute("perception", "ci", run_id, work, results)
+    report = out["report"]
+    assert report["dataset"] == "push_block-fixed-short-report"
+    assert report["cells"] == ["all", "visible"]
+    assert report["calibration_episodes"] == report["reported_episodes"] == 2
+    for who in ("model", "prior", "empty"):
+        for cells in ("all", "visible"):
+            block = report[who][cells]
+            assert set(block["thresholds"]) == {"agent", "goal", "block"}
+            assert all(0.0 < t < 1.0 for t in block["thresholds"].values())
+            for key in ("iou@0.4", "iou@cal", "iou@0.4/agent", "iou@cal/agent",
+                        "iou@cal/block"):
+                assert 0.0 <= block[key] <= 1.0, (who, cells, key)
+    assert report["empty"]["all"]["iou@0.4/agent"] == 0.0
+    assert report["prior"]["all"]["iou@cal/goal"] == 1.0  # the fixed arena's goal never moves
+    assert report["pose"]["metres"] >= 0.0 and 0.0 <= report["pose"]["within_cell"] <= 1.0
+    assert report["train_minutes"] > 0.0 and report["heldout"] is None
+    assert out["validation"]["samples"] > 0 and out["train"]["steps"] == 4
+    manifest = json.load(open(os.path.join(work, "data", "push_block-fixed-short",
+                                           "manifest.json")))
+    assert manifest["episode_steps"] == 3 and manifest["visibility"]["occlusion"] is True
+    assert manifest["env_options"]["rotate_arena"] is False
+    # a dataset placed in the work directory must be the spec's
+    spec = experiments.find_run("perception", "ci", run_id).dataset
+    check_dataset_matches(spec, manifest, "here")
+    with pytest.raises(ValueError, match=r"seed: recorded 10000, the grid wants 5"):
+        check_dataset_matches(dataclasses.replace(spec, seed=5), manifest, "here")
+    # the true-pose ceiling reads the recorded poses, on the same datasets, and has no pose head
+    ceiling = experiments.execute("perception", "ci",
+                                  "perception/push_block-fixed-short/world/true-pose/seed0",
+                                  work, results)
+    assert ceiling["report"]["pose"] is None and 0.0 <= ceiling["report"]["model"]["visible"][
+        "iou@cal"] <= 1.0
+    # Table 2 again from such results: the first table holds none of them
+    stored = tables.load_results(results, "perception")
+    assert len(stored) == 2
+    table = tables.perception_table(stored)
+    assert table["rows"] == {} and table["report"]["runs"] == 2
+    row = table["report"]["rows"]["push_block-fixed-short"]
+    assert set(row["frames"]["world"]) == {"grounded", "true-pose"}
+    assert row["frames"]["world"]["grounded"]["pose"]["metres"]["n"] == 1
+    md = tables.perception_markdown(table)
+    assert "HEV-CVT, true pose" in md and "visible cells, calibrated" in md
+    # three seeds a frame: the grounded world frame wins whole, the verdicts say so
+    grounded = [r for r in stored if r["run"]["grounding"] == "estimated"][0]
+    many = [_grounded_copy(grounded, frame, seed, scale)
+            for seed in range(3) for frame, scale in (("world", 0.6), ("ego", 0.3),
+                                                      ("ego_forward", 0.2))]
+    many.append(_grounded_copy(grounded, "world", 0, 0.2, grounding="none"))
+    again = tables.report_table(many)
+    verdicts = again["rows"]["push_block-fixed-short"]["verdicts"]
+    assert set(verdicts) == {"all@0.4", "all@cal", "visible@0.4", "visible@cal"}
+    assert verdicts["visible@cal"]["verdict"] == "reproduced"
+    assert verdicts["all@0.4"]["moving"]["block"]["world_beats_prior"] == "reproduced"
+    assert list(verdicts["all@0.4"]["moving"]) == ["agent", "block"]  # the goal is static
+    assert again["claim"] == again["beats_prior"] == "reproduced"
+    assert "HEV-CVT, paper's variant" in tables.report_markdown(again)
 
 
 def test_scene_dependence_tells_a_model_that_reads_its_scene_from_one_that_does_not():

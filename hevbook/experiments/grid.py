@@ -10,7 +10,11 @@ grid               what it holds
 perception         HEV-CVT trained on one recorded dataset per env (Push Block twice: arena
                    fixed, the paper's setting, and rotated at each reset), for each target
                    frame (world, ego, ego_forward) and seed; Planar Construction is also
-                   validated on wall and floor colours of hues never seen in training
+                   validated on wall and floor colours of hues never seen in training. Then
+                   the grounded grid (:func:`grounded_grid`, Table 2 again): the model that
+                   estimates its pose, on datasets of many short episodes (Dungeon Escape
+                   also with the arena fixed), beside the paper's variant and the true-pose
+                   ceiling, every run scored on a report dataset of fresh episodes by one rule
 marl               MA-POCA teams for each env, frame and seed on a preset of the task that
                    the profile's budget can learn; Push Block also trains world-frame teams
                    with the arena fixed
@@ -30,6 +34,7 @@ for the tests.
 
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 from dataclasses import asdict, dataclass, field
 
@@ -47,22 +52,67 @@ class DatasetSpec:
         env: the env.
         options: env options (``make_env`` keywords) of the recording.
         episodes: episodes recorded.
-        max_steps: decisions per episode (short episodes give more varied scenes).
+        max_steps: the env's decision limit of the recording, or ``None`` for the env's own
+            (a recording of short episodes stops each one after ``episode_steps``).
         seed: episode ``e`` is reset with ``seed + e``.
         image_size: ``(width, height)`` of the camera images.
+        episode_steps: record only the first so many decisions of each episode (many short
+            episodes, layouts drawn afresh), or ``None`` for every decision.
+        visibility: store each sample's per-cell visibility masks
+            (:mod:`hevbook.data.visibility`).
+        occlusion: with ``visibility``, a cell also needs a clear line of sight.
+
+    Raises:
+        ValueError: neither ``max_steps`` nor ``episode_steps`` bounds an episode, or
+            ``occlusion`` without ``visibility``.
     """
 
     name: str
     env: str
     options: dict
     episodes: int
-    max_steps: int
+    max_steps: int | None
     seed: int
     image_size: tuple
+    episode_steps: int | None = None
+    visibility: bool = False
+    occlusion: bool = False
+
+    def __post_init__(self):
+        if self.max_steps is None and self.episode_steps is None:
+            raise ValueError(f"dataset {self.name!r}: max_steps=None (the env's own limit) needs "
+                             f"episode_steps to bound what is recorded of an episode")
+        if self.occlusion and not self.visibility:
+            raise ValueError(f"dataset {self.name!r}: occlusion=True needs visibility=True")
+
+    @property
+    def decisions(self) -> int:
+        """The most decisions recorded of an episode: ``episode_steps`` where set, else
+        ``max_steps``."""
+        return self.episode_steps if self.episode_steps is not None else self.max_steps
 
     def record_options(self) -> dict:
-        """The env options of the recording, ``max_steps`` included."""
-        return {**self.options, "max_steps": self.max_steps}
+        """The env options of the recording, ``max_steps`` included where the spec sets it."""
+        return {**self.options, **({} if self.max_steps is None
+                                   else {"max_steps": self.max_steps})}
+
+    def to_dict(self) -> dict:
+        """The spec as plain data; the fields added for short episodes are left out while they
+        hold their defaults, so a result stored before they existed still matches its run."""
+        return _without_defaults(asdict(self), _DATASET_LATER_FIELDS)
+
+
+#: :class:`DatasetSpec` fields added after results were stored, with their defaults.
+_DATASET_LATER_FIELDS = {"episode_steps": None, "visibility": False, "occlusion": False}
+#: :class:`PerceptionRun` fields added after results were stored, with their defaults.
+_RUN_LATER_FIELDS = {"grounding": "none", "geometry": (), "report": None, "settings": ()}
+#: the path segment of a run's id for each grounding (``""``: the paper's variant, whose ids
+#: are those of the first grid).
+GROUNDING_IDS = {"none": "", "estimated": "grounded/", "true": "true-pose/"}
+
+
+def _without_defaults(values: dict, later: dict) -> dict:
+    return {k: v for k, v in values.items() if not (k in later and v == later[k])}
 
 
 @dataclass(frozen=True)
@@ -77,7 +127,20 @@ class PerceptionRun:
         steps: optimiser steps.
         batch_size: samples per step.
         backbone: ``"cnn"`` or an EfficientNet name.
-        heldout: a second validation dataset (never trained on), or ``None``.
+        heldout: a second validation dataset (never trained on), or ``None``; for a run with a
+            ``report`` dataset it is scored by the same rule as the report.
+        grounding: :class:`~hevbook.perception.model.HEVCVTConfig`'s ``grounding``:
+            ``"none"`` (the paper's variant), ``"estimated"`` (the pose head) or ``"true"``
+            (the true-pose ceiling).
+        geometry: the grounded attention's geometric forms (``HEVCVTConfig.geometry``), or
+            ``()`` for the config's default.
+        report: the dataset of fresh episodes the run is reported on (split by episode into a
+            calibration half and a reported half, :data:`REPORT_SPLIT_SEED`), or ``None``.
+        settings: :class:`~hevbook.perception.train.PerceptionTrainConfig` fields that differ
+            from the stock values, as ``(name, value)`` pairs.
+
+    Raises:
+        ValueError: an unknown grounding.
     """
 
     profile: str
@@ -88,19 +151,46 @@ class PerceptionRun:
     batch_size: int = 8
     backbone: str = "cnn"
     heldout: DatasetSpec | None = None
+    grounding: str = "none"
+    geometry: tuple = ()
+    report: DatasetSpec | None = None
+    settings: tuple = ()
     kind: str = field(default="perception", init=False)
+
+    def __post_init__(self):
+        if self.grounding not in GROUNDING_IDS:
+            raise ValueError(f"unknown grounding {self.grounding!r}; allowed: "
+                             f"{list(GROUNDING_IDS)}")
 
     @property
     def id(self) -> str:
-        return f"perception/{self.dataset.name}/{self.target}/seed{self.seed}"
+        return (f"perception/{self.dataset.name}/{self.target}/"
+                f"{GROUNDING_IDS[self.grounding]}seed{self.seed}")
 
     @property
     def env(self) -> str:
         return self.dataset.env
 
+    @property
+    def variant(self) -> str:
+        """``"paper"``, ``"grounded"`` or ``"true-pose"``: the model's grounding, as the
+        tables name it."""
+        return {"none": "paper", "estimated": "grounded", "true": "true-pose"}[self.grounding]
+
+    def fields(self) -> dict:
+        """The run as plain data without its ``id``; the fields added for the grounded grid
+        are left out while they hold their defaults (so are the datasets'), so a result stored
+        before they existed still matches its run."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        values = _without_defaults(values, _RUN_LATER_FIELDS)
+        for key in ("dataset", "heldout", "report"):
+            if values.get(key) is not None:
+                values[key] = values[key].to_dict()
+        return values
+
     def to_dict(self) -> dict:
         """The run as plain data (what its result file records), with its ``id``."""
-        return dict(asdict(self), id=self.id)
+        return dict(self.fields(), id=self.id)
 
 
 @dataclass(frozen=True)
@@ -182,28 +272,36 @@ class LoopRun:
 
     def to_dict(self) -> dict:
         """The run as plain data (what its result file records), with its ``id``."""
-        return dict(asdict(self), id=self.id)
+        return dict(asdict(self), perception=self.perception.fields(), id=self.id)
 
 
 # -- the grids ----------------------------------------------------------------------------------
 
 #: per profile: image size, dataset episodes and decisions, perception steps, backbone,
-#: perception seeds, MARL seeds, evaluation episodes.
+#: perception seeds, MARL seeds, evaluation episodes; for the grounded grid
+#: (:func:`perception_grid`) the short-episode datasets (``short_episodes`` of
+#: ``short_decisions`` decisions each), their report datasets (``report_episodes``) and the
+#: optimiser steps of its runs (``grounded_steps``).
 _SCALE = {
     "ci": dict(image=(120, 56), episodes=2, decisions=12, steps=4, backbone="cnn",
                perception_seeds=(0,), marl_seeds=(0, 1), eval_episodes=2, loop_episodes=2,
                loop_dataset_episodes={"push_block": 2, "dungeon_escape": 2,
-                                      "planar_construction": 2}),
+                                      "planar_construction": 2},
+               short_episodes=4, short_decisions=3, report_episodes=4, grounded_steps=4),
     "book": dict(image=(120, 56), episodes=250, decisions=80, steps=3000, backbone="cnn",
                  perception_seeds=(0, 1, 2), marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100,
                  loop_episodes=50,
                  loop_dataset_episodes={"push_block": 1500, "dungeon_escape": 250,
-                                        "planar_construction": 250}),
+                                        "planar_construction": 250},
+                 short_episodes=2000, short_decisions=10, report_episodes=400,
+                 grounded_steps=6000),
     "paper": dict(image=(480, 224), episodes=2000, decisions=80, steps=100_000,
                   backbone="efficientnet-b4", perception_seeds=(0, 1, 2),
                   marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100, loop_episodes=100,
                   loop_dataset_episodes={"push_block": 2000, "dungeon_escape": 2000,
-                                         "planar_construction": 2000}),
+                                         "planar_construction": 2000},
+                  short_episodes=2000, short_decisions=10, report_episodes=400,
+                  grounded_steps=100_000),
 }
 
 #: per profile and env: ``(preset, agent steps)`` of the MARL grid. The book presets are small
@@ -232,10 +330,72 @@ MARL_TASKS = {
 #: 0.35 after 280 k agent steps where the stock minibatch reached 0.17.
 MARL_SETTINGS = {"ci": (("minibatch", 256),), "book": (("minibatch", 256),), "paper": ()}
 
-#: first episode seed of each dataset (far from the chapters' seeds and from each other).
+#: first episode seed of each dataset (far from the chapters' seeds and from each other). A
+#: short-episode training set starts where the dataset of its row in the first grid did (Push
+#: Block fixed at 10,000 as the lead's recording of it; Dungeon Escape with the arena fixed is
+#: new, at 80,000); the report sets and the held-out colours lie apart from every other, at
+#: 70,000 + 1,000 k (400 episodes each in the book and paper grids).
 _DATASET_SEEDS = {"push_block-fixed": 10_000, "push_block-rotated": 20_000,
                   "dungeon_escape": 30_000, "planar_construction": 40_000,
-                  "planar_construction-heldout-colours": 50_000, "loop": 60_000}
+                  "planar_construction-heldout-colours": 50_000, "loop": 60_000,
+                  "push_block-fixed-short": 10_000, "push_block-rotated-short": 20_000,
+                  "dungeon_escape-fixed-short": 80_000, "dungeon_escape-rotated-short": 30_000,
+                  "planar_construction-short": 40_000,
+                  "push_block-fixed-short-report": 70_000,
+                  "push_block-rotated-short-report": 71_000,
+                  "dungeon_escape-fixed-short-report": 72_000,
+                  "dungeon_escape-rotated-short-report": 73_000,
+                  "planar_construction-short-report": 74_000,
+                  "planar_construction-heldout-colours-short": 75_000}
+
+#: the short-episode training sets of the grounded grid: name -> (env, options), in grid order.
+SHORT_DATASETS = {
+    "push_block-fixed-short": ("push_block", {"rotate_arena": False}),
+    "push_block-rotated-short": ("push_block", {"rotate_arena": True}),
+    "dungeon_escape-fixed-short": ("dungeon_escape", {"rotate_arena": False}),
+    "dungeon_escape-rotated-short": ("dungeon_escape", {"rotate_arena": True}),
+    "planar_construction-short": ("planar_construction",
+                                  {"randomize_colors": True, "color_hues": [0.0, 300.0]}),
+}
+#: the held-out-colours set of a short-episode training set (scored as its report is).
+SHORT_HELDOUT = {"planar_construction-short": "planar_construction-heldout-colours-short"}
+#: the seed of the split of every report dataset into its calibration and reported halves
+#: (:func:`~hevbook.data.dataset.split_by_episode`, half the episodes each): one split for
+#: every run, model and baseline alike.
+REPORT_SPLIT_SEED = 0
+#: the share of a report dataset's episodes in its calibration half.
+REPORT_CALIBRATION_FRACTION = 0.5
+
+#: the geometric forms of the grounded runs' attention (``HEVCVTConfig.geometry``).
+GROUNDED_GEOMETRY = ("bearing", "range")
+#: per profile: the training settings of the grounded grid (all its runs, the paper variant
+#: and the true-pose ceiling beside the grounded model included, so they differ only in
+#: grounding): shuffled across the whole dataset, each sample mirrored east-west with
+#: probability 0.5 where :data:`FLIP_ENVS` allows it.
+GROUNDED_SETTINGS = {p: (("sampler", "shuffle"), ("flip_east_west", 0.5))
+                     for p in ("ci", "book", "paper")}
+#: the envs whose scenes the east-west flip maps to scenes the env draws
+#: (:mod:`hevbook.data.augment`): Push Block (fixed: the goal on the south wall; rotated:
+#: another wall the env also draws) and Planar Construction's symmetric stadium, not Dungeon
+#: Escape, whose portal lies in one corner (a mirrored dungeon has it in the other, a layout no
+#: quarter turn gives).
+FLIP_ENVS = ("push_block", "planar_construction")
+
+
+def grounded_settings(profile: str, env: str) -> tuple:
+    """The training settings of a grounded-grid run (:data:`GROUNDED_SETTINGS`), without the
+    east-west flip on an env outside :data:`FLIP_ENVS`.
+
+    Args:
+        profile: ``"ci"``, ``"book"`` or ``"paper"``.
+        env: the env.
+
+    Returns:
+        ``(name, value)`` pairs.
+    """
+    _check_profile(profile)
+    return tuple((k, v) for k, v in GROUNDED_SETTINGS[profile]
+                 if not (k == "flip_east_west" and env not in FLIP_ENVS))
 
 #: Planar Construction's colour split: training hues and held-out hues, in degrees.
 TRAIN_HUES = (0.0, 300.0)
@@ -266,13 +426,30 @@ def datasets(profile: str) -> dict[str, DatasetSpec]:
              ("planar_construction-heldout-colours", "planar_construction",
               {"randomize_colors": True, "color_hues": list(HELDOUT_HUES)},
               max(1, s["episodes"] // 10))]
-    return {name: DatasetSpec(name, env, options, episodes, s["decisions"],
-                              _DATASET_SEEDS[name], tuple(s["image"]))
-            for name, env, options, episodes in specs}
+    out = {name: DatasetSpec(name, env, options, episodes, s["decisions"],
+                             _DATASET_SEEDS[name], tuple(s["image"]))
+           for name, env, options, episodes in specs}
+    # the grounded grid's: short episodes with visibility (occlusion on), each training set with
+    # its report set, Planar Construction also with held-out colours of report size
+    short = []
+    for name, (env, options) in SHORT_DATASETS.items():
+        short += [(name, env, options, s["short_episodes"]),
+                  (name + "-report", env, options, s["report_episodes"])]
+        if name in SHORT_HELDOUT:
+            short.append((SHORT_HELDOUT[name], env, {**options, "color_hues": list(HELDOUT_HUES)},
+                          s["report_episodes"]))
+    out.update({name: DatasetSpec(name, env, dict(options), episodes, None,
+                                  _DATASET_SEEDS[name], tuple(s["image"]),
+                                  episode_steps=s["short_decisions"], visibility=True,
+                                  occlusion=True)
+                for name, env, options, episodes in short})
+    return out
 
 
 def perception_grid(profile: str) -> list[PerceptionRun]:
-    """The perception runs of a profile, in the order they should run.
+    """The perception runs of a profile, in the order they should run: the first grid (the
+    paper's variant on the 80-decision datasets), then the grounded grid
+    (:func:`grounded_grid`).
 
     Args:
         profile: ``"ci"``, ``"book"`` or ``"paper"``.
@@ -293,6 +470,57 @@ def perception_grid(profile: str) -> list[PerceptionRun]:
                 for target in FRAMES:
                     runs.append(PerceptionRun(profile, d[name], target, seed, s["steps"],
                                               backbone=s["backbone"], heldout=heldout))
+    return runs + grounded_grid(profile)
+
+
+#: the ablations beside the grounded model, trained on Push Block with the arena fixed in the
+#: world frame for every seed: the paper's variant (no pose) and the true-pose ceiling.
+GROUNDING_ABLATIONS = ("none", "true")
+
+
+def grounded_grid(profile: str) -> list[PerceptionRun]:
+    """The grounded grid (Table 2 again): HEV-CVT with an estimated pose
+    (``grounding="estimated"``) on the short-episode datasets, every frame and seed, each run
+    reported on its report dataset, in an order whose first part answers the question: Push
+    Block with the arena fixed, seed 0, world and ego frames, then the paper's variant and the
+    true-pose ceiling (:data:`GROUNDING_ABLATIONS`, world frame), then ego_forward; then seeds 1
+    and 2 of the same; then Push Block rotated, Dungeon Escape (fixed and rotated, seed by
+    seed) and Planar Construction (also scored on held-out colours).
+
+    Args:
+        profile: ``"ci"``, ``"book"`` or ``"paper"``.
+
+    Returns:
+        A list of :class:`PerceptionRun`.
+    """
+    _check_profile(profile)
+    s = _SCALE[profile]
+    d = datasets(profile)
+
+    def run(name, target, seed, grounding="estimated"):
+        spec = d[name]
+        return PerceptionRun(profile, spec, target, seed, s["grounded_steps"],
+                             backbone=s["backbone"],
+                             heldout=d[SHORT_HELDOUT[name]] if name in SHORT_HELDOUT else None,
+                             grounding=grounding,
+                             geometry=GROUNDED_GEOMETRY if grounding != "none" else (),
+                             report=d[name + "-report"],
+                             settings=grounded_settings(profile, spec.env))
+
+    seeds = s["perception_seeds"]
+    runs = []
+    for seed in seeds:
+        fixed = "push_block-fixed-short"
+        runs += [run(fixed, "world", seed), run(fixed, "ego", seed)]
+        runs += [run(fixed, "world", seed, g) for g in GROUNDING_ABLATIONS]
+        runs.append(run(fixed, "ego_forward", seed))
+    groups = [("push_block-rotated-short",),
+              ("dungeon_escape-fixed-short", "dungeon_escape-rotated-short"),
+              ("planar_construction-short",)]
+    for names in groups:
+        for seed in seeds:
+            for name in names:
+                runs += [run(name, target, seed) for target in FRAMES]
     return runs
 
 
@@ -433,9 +661,18 @@ def find_run(kind: str, profile: str, run_id: str):
 #: out (Push Block ``tiny`` 0.63, its ego frame 0.65; Dungeon Escape ``book`` 1.00; Planar
 #: Construction ``book`` 1.10; before them the grid's own runs took 0.94, 1.21 and 1.24).
 #: Recording and closed-loop costs count every episode to its limit: an upper bound.
+#: A grounded model's step (pose head, bearing and range biases) costs ``grounded_step_factor``
+#: times the paper variant's, and a sample recorded with visibility and occlusion
+#: ``visibility_record_factor`` times one without. Both are ratios measured beside each other in
+#: one process on this 2-core machine while others used it (2026-12-18; Push Block fixed,
+#: 120 x 56, short episodes of 10 decisions): the fastest of four alternating 15-step runs of
+#: each model (batch 8, one thread, shuffled, east-west flip 0.5) took 0.575 s a step for the
+#: paper variant, 0.564 grounded and 0.544 with the true pose; 60 samples recorded took
+#: 0.036 s each with visibility and occlusion, 0.016 without.
 _COST = {"perception_step_s": {"push_block": 0.315, "dungeon_escape": 0.315,
                                "planar_construction": 0.449},
-         "record_sample_s": 0.01, "loop_decision_s": 0.02,
+         "grounded_step_factor": 1.0,
+         "record_sample_s": 0.01, "visibility_record_factor": 2.2, "loop_decision_s": 0.02,
          "marl_kilostep_s": {"push_block": 0.63, "dungeon_escape": 1.00,
                              "planar_construction": 1.10}}
 
@@ -454,7 +691,8 @@ def training_cost(run) -> float:
         ValueError: for another kind of run.
     """
     if isinstance(run, PerceptionRun):
-        return run.steps * _COST["perception_step_s"][run.dataset.env]
+        factor = _COST["grounded_step_factor"] if run.grounding != "none" else 1.0
+        return run.steps * _COST["perception_step_s"][run.dataset.env] * factor
     if isinstance(run, MarlRun):
         return run.steps / 1000 * _COST["marl_kilostep_s"][run.env]
     raise ValueError(f"training_cost needs a PerceptionRun or a MarlRun, got {run!r}")
@@ -462,6 +700,8 @@ def training_cost(run) -> float:
 
 #: the CPU-hours the ``book`` grid was meant to fit in (on this project's 2-core machine).
 BOOK_BUDGET_CPU_HOURS = 20.0
+#: the CPU-hours issue 20 allows the grounded grid's new runs (training and recording).
+GROUNDED_BUDGET_CPU_HOURS = 25.0
 
 
 def grid_cost(profile: str) -> dict:
@@ -472,20 +712,28 @@ def grid_cost(profile: str) -> dict:
         profile: ``"ci"``, ``"book"`` or ``"paper"``.
 
     Returns:
-        ``{"runs": {kind: n}, "cpu_hours": {part: hours}, "total_cpu_hours"}``.
+        ``{"runs": {kind: n}, "cpu_hours": {part: hours}, "total_cpu_hours"}`` (``runs``'s
+        ``perception`` counts both perception grids, ``grounded`` the second); the parts are
+        ``perception`` (the first grid), ``grounded`` (:func:`grounded_grid`), ``loop``,
+        ``marl`` and ``datasets`` (every recording).
     """
-    perception = perception_grid(profile)
+    grounded = grounded_grid(profile)
+    perception = perception_grid(profile)[:-len(grounded) or None]
     marl = marl_grid(profile)
     models = {r.perception.id: r.perception for r in loop_grid(profile)}
-    record = sum(d.episodes * d.max_steps for d in datasets(profile).values())
-    record += sum(m.dataset.episodes * m.dataset.max_steps for m in models.values())
+    record = sum(d.episodes * d.decisions * (_COST["visibility_record_factor"]
+                                             if d.visibility else 1.0)
+                 for d in datasets(profile).values())
+    record += sum(m.dataset.episodes * m.dataset.decisions for m in models.values())
     # at most: every evaluation episode of the predicted variant (the one that renders) played
     # to the preset's limit
     loop = sum(r.episodes * r.perception.dataset.max_steps
                for r in loop_grid(profile)) * _COST["loop_decision_s"]
     hours = {"perception": sum(map(training_cost, perception)) / 3600,
+             "grounded": sum(map(training_cost, grounded)) / 3600,
              "loop": (sum(map(training_cost, models.values())) + loop) / 3600,
              "marl": sum(map(training_cost, marl)) / 3600,
              "datasets": record * _COST["record_sample_s"] / 3600}
-    return {"runs": {"perception": len(perception), "marl": len(marl)},
+    return {"runs": {"perception": len(perception) + len(grounded), "grounded": len(grounded),
+                     "marl": len(marl)},
             "cpu_hours": hours, "total_cpu_hours": sum(hours.values())}

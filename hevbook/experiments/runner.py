@@ -133,6 +133,10 @@ def dataset_dir(work_dir: str, spec) -> str:
 def ensure_dataset(spec, work_dir: str, progress: bool = False) -> str:
     """Record a grid's dataset unless it is complete already (resuming a partial recording).
 
+    A complete dataset found there (recorded by another process, or placed there by hand) must
+    have been recorded as the spec says: the same env, options, policy, seeds, episodes, image
+    size, episode length and visibility (:func:`check_dataset_matches`).
+
     Args:
         spec: the :class:`~hevbook.experiments.grid.DatasetSpec`.
         work_dir: the work directory (the dataset goes to its ``data/``).
@@ -140,6 +144,9 @@ def ensure_dataset(spec, work_dir: str, progress: bool = False) -> str:
 
     Returns:
         The dataset directory.
+
+    Raises:
+        ValueError: a complete dataset there was recorded otherwise.
     """
     from ..data import record_dataset
     from ..data.format import MANIFEST_NAME, read_manifest
@@ -148,11 +155,48 @@ def ensure_dataset(spec, work_dir: str, progress: bool = False) -> str:
     with _file_lock(path + ".lock"):
         manifest = os.path.join(path, MANIFEST_NAME)
         if os.path.isfile(manifest) and read_manifest(path).get("complete"):
+            check_dataset_matches(spec, read_manifest(path), path)
             return path
         record_dataset(spec.env, spec.episodes, path, policy="heuristic", seed=spec.seed,
                        resume=True, image_size=tuple(spec.image_size),
-                       env_options=spec.record_options(), progress=progress)
+                       env_options=spec.record_options(), progress=progress,
+                       episode_steps=spec.episode_steps, visibility=spec.visibility,
+                       visibility_occlusion=spec.occlusion)
     return path
+
+
+def check_dataset_matches(spec, manifest: dict, path: str) -> None:
+    """Check that a recorded dataset is the one a spec describes.
+
+    Args:
+        spec: the :class:`~hevbook.experiments.grid.DatasetSpec`.
+        manifest: the dataset's manifest.
+        path: its directory (for the message).
+
+    Raises:
+        ValueError: naming each field that differs, with both values.
+    """
+    recorded_visibility = manifest.get("visibility") or None
+    want = {"env": spec.env, "policy": "heuristic", "seed": spec.seed,
+            "episodes_requested": spec.episodes, "image_size": list(spec.image_size),
+            "episode_steps": spec.episode_steps,
+            "visibility": bool(spec.visibility),
+            "occlusion": bool(spec.occlusion)}
+    got = {"env": manifest.get("env"), "policy": manifest.get("policy"),
+           "seed": manifest.get("seed"), "episodes_requested": manifest.get("episodes_requested"),
+           "image_size": list(manifest.get("image_size") or []),
+           "episode_steps": manifest.get("episode_steps"),
+           "visibility": recorded_visibility is not None,
+           "occlusion": bool(recorded_visibility and recorded_visibility.get("occlusion"))}
+    recorded_options = manifest.get("env_options", {})
+    for key, value in spec.record_options().items():
+        want[f"env_options.{key}"] = _plain(value)
+        got[f"env_options.{key}"] = recorded_options.get(key)
+    differ = [f"{k}: recorded {got[k]!r}, the grid wants {want[k]!r}" for k in want
+              if got[k] != want[k]]
+    if differ:
+        raise ValueError(f"the dataset at {path} is not the grid's {spec.name!r}: "
+                         + "; ".join(differ) + " (move it away to record it again)")
 
 
 _STARTED_AT_COMMIT: dict = {}
@@ -188,8 +232,15 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
 
     The model is compared on the same validation episodes with the two trivial baselines of
     :mod:`hevbook.perception.baselines`: all empty, and the map prior fitted on the run's own
-    training split in the same frame. A run with a held-out dataset is evaluated on all of it
-    too (model and prior).
+    training split in the same frame. A run with a held-out dataset (and no report dataset) is
+    evaluated on all of it too (model and prior).
+
+    A run with a report dataset (the grounded grid) is also scored by the one rule of
+    :func:`hevbook.perception.calibration.score_predictor` on it (:func:`report_scores`): the
+    model, the map prior (through its soft map) and the empty map, at 0.4 and at per-class
+    thresholds calibrated on its calibration half, on all cells and on the visible ones; with
+    the pose head's errors there, for a model that estimates its poses; its held-out colours
+    the same way. The result keeps the ``validation`` block beside it, under ``report``.
 
     Args:
         run: the :class:`~hevbook.experiments.grid.PerceptionRun`.
@@ -209,8 +260,7 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
     import torch
 
     from ..data import open_dataset, split_by_episode
-    from ..perception import (HEVCVTConfig, MapPrior, PerceptionTrainConfig, empty_probabilities,
-                              load_model, train_perception)
+    from ..perception import (MapPrior, empty_probabilities, load_model, train_perception)
     from ..perception.train import METRICS_NAME, evaluate, resolve_device
 
     _started_commit()
@@ -221,10 +271,9 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
         return done
     data = ensure_dataset(run.dataset, work_dir, progress=progress)
     heldout = ensure_dataset(run.heldout, work_dir, progress=progress) if run.heldout else None
-    config = PerceptionTrainConfig(
-        data=data, target=run.target, out=out, steps=run.steps, batch_size=run.batch_size,
-        seed=run.seed, threads=threads, checkpoint_every=100,
-        model=HEVCVTConfig(backbone=run.backbone))
+    report_data = (ensure_dataset(run.report, work_dir, progress=progress) if run.report
+                   else None)
+    config = perception_train_config(run, data, out, threads)
     with _file_lock(out + ".lock"):  # closed-loop runs share one model: one trains it
         if not os.path.isfile(os.path.join(out, METRICS_NAME)):
             resume = os.path.isfile(os.path.join(out, "config.json"))
@@ -236,7 +285,10 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
     threads_before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        ds = open_dataset(data, target=run.target)
+        # a grounded model's batches carry the recorded poses: the true-pose ceiling reads them,
+        # the pose head is scored against them
+        poses = run.grounding != "none"
+        ds = open_dataset(data, target=run.target, include_poses=poses)
         classes = ds.manifest["classes"]
         train_idx, val_idx = split_by_episode(ds, config.val_fraction, seed=run.seed)
         model = load_model(out).to(resolve_device("auto"))
@@ -251,13 +303,19 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
             from .examples import write_examples
 
             write_examples(run, model, prior, ds, val_idx, results_dir)
-        held = None
-        if heldout is not None:
+        held, report = None, None
+        if heldout is not None and report_data is None:
             hs = open_dataset(heldout, target=run.target)
             every = list(range(len(hs)))
             held = {"dataset": run.heldout.name, "samples": len(every),
                     "model": _iou_row(evaluate(model, hs, every), classes),
                     "prior": _iou_row(evaluate(prior, hs, every), classes)}
+        if report_data is not None:
+            report = report_scores(model, prior, report_data, run.target, run.report.name)
+            report["train_minutes"] = trained["train_seconds"] / 60
+            report["heldout"] = (report_scores(model, prior, heldout, run.target,
+                                               run.heldout.name)
+                                 if heldout is not None else None)
         eval_seconds = time.perf_counter() - t0
     finally:
         torch.set_num_threads(threads_before)
@@ -266,10 +324,99 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
                          "threads": trained["threads"], "parameters": trained["parameters"],
                          "train_samples": len(train_idx)},
                   eval_seconds=eval_seconds)
+    if report is not None:
+        result["report"] = report
     if done is not None:
         return _plain(dict(result, retrained=True))
     _write_json(result_path(results_dir, run), result)
     return _plain(result)
+
+
+def perception_train_config(run: PerceptionRun, data: str, out: str, threads: int = 1):
+    """The training config of a perception run: the stock
+    :class:`~hevbook.perception.train.PerceptionTrainConfig` with the run's steps, batch,
+    seed, backbone, grounding and geometry, and its ``settings``.
+
+    Args:
+        run: the :class:`~hevbook.experiments.grid.PerceptionRun`.
+        data: its dataset directory.
+        out: its run directory.
+        threads: torch threads.
+
+    Returns:
+        The :class:`~hevbook.perception.train.PerceptionTrainConfig`.
+
+    Raises:
+        ValueError: a setting that is not a field of the config, or one of the fields the run
+            itself sets.
+    """
+    import dataclasses
+
+    from ..perception import HEVCVTConfig, PerceptionTrainConfig
+
+    settings = dict(run.settings)
+    names = {f.name for f in dataclasses.fields(PerceptionTrainConfig)}
+    own = {"data", "target", "out", "steps", "batch_size", "seed", "threads", "model"}
+    bad = sorted(k for k in settings if k not in names or k in own)
+    if bad:
+        raise ValueError(f"{run.id}: settings {bad} are not PerceptionTrainConfig fields a run "
+                         f"may set; allowed: {sorted(names - own)}")
+    model = {"backbone": run.backbone, "grounding": run.grounding}
+    if run.geometry:
+        model["geometry"] = tuple(run.geometry)
+    return PerceptionTrainConfig(
+        data=data, target=run.target, out=out, steps=run.steps, batch_size=run.batch_size,
+        seed=run.seed, threads=threads, checkpoint_every=100, model=HEVCVTConfig(**model),
+        **settings)
+
+
+def report_scores(model, prior, path: str, target: str, name: str) -> dict:
+    """A model and both baselines scored on a report dataset by the one rule
+    (:func:`hevbook.perception.calibration.score_predictor`): the dataset's episodes split in
+    half (:data:`~hevbook.experiments.grid.REPORT_SPLIT_SEED`), thresholds calibrated per class
+    on one half, IoU at 0.4 and at them on the other, on all cells and, where the dataset has
+    masks, on the visible ones.
+
+    Args:
+        model: the trained :class:`~hevbook.perception.model.HEVCVT`.
+        prior: the :class:`~hevbook.perception.baselines.MapPrior` of its training split
+            (scored through :meth:`~hevbook.perception.baselines.MapPrior.occupancy_probabilities`).
+        path: the report dataset's directory.
+        target: the frame of the map.
+        name: the dataset's name (recorded in the block).
+
+    Returns:
+        ``{"dataset", "cells", "calibration_samples", "reported_samples",
+        "calibration_episodes", "reported_episodes", "model", "prior", "empty", "pose"}``: each
+        of ``model``, ``prior`` and ``empty`` as ``score_predictor`` gives it (per cell set:
+        the calibrated ``thresholds`` per class, ``iou@0.4``, ``iou@cal`` and their per-class
+        keys); ``pose`` the pose head's errors on the reported half (``metres`` and
+        ``degrees`` medians, ``metres_mean``, ``within_cell``), ``None`` for a model without
+        a pose head.
+    """
+    from ..data import open_dataset, split_by_episode
+    from ..perception import empty_probabilities
+    from ..perception.calibration import score_predictor
+    from ..perception.train import evaluate
+    from .grid import REPORT_CALIBRATION_FRACTION, REPORT_SPLIT_SEED
+
+    rs = open_dataset(path, target=target, include_poses=model.config.grounding != "none")
+    calibration, reported = split_by_episode(rs, REPORT_CALIBRATION_FRACTION,
+                                             seed=REPORT_SPLIT_SEED)
+    cells = ("all", "visible") if rs.has_visibility else ("all",)
+    block = {"dataset": name, "cells": list(cells),
+             "calibration_samples": len(calibration), "reported_samples": len(reported),
+             "calibration_episodes": len(set(rs.episode_of_sample[calibration].tolist())),
+             "reported_episodes": len(set(rs.episode_of_sample[reported].tolist()))}
+    for who, predictor in (("model", model), ("prior", prior.occupancy_probabilities),
+                           ("empty", empty_probabilities)):
+        block[who] = score_predictor(predictor, rs, calibration, reported, cells=cells)
+    block["pose"] = None
+    if model.config.grounding == "estimated":
+        errors = evaluate(model, rs, reported)
+        block["pose"] = {k.split("/", 1)[1]: v for k, v in errors.items()
+                         if k.startswith("pose/")}
+    return block
 
 
 def write_missing_examples(profile: str, work_dir: str, results_dir: str,
@@ -305,7 +452,8 @@ def write_missing_examples(profile: str, work_dir: str, results_dir: str,
                     or os.path.isfile(examples_path(results_dir, run))
                     or not os.path.isfile(os.path.join(out, METRICS_NAME))):
                 continue
-            ds = open_dataset(dataset_dir(work_dir, run.dataset), target=run.target)
+            ds = open_dataset(dataset_dir(work_dir, run.dataset), target=run.target,
+                              include_poses=run.grounding != "none")  # the true-pose ceiling's
             # the split execute_perception used: the config's default validation share
             train_idx, val_idx = split_by_episode(ds, PerceptionTrainConfig.val_fraction,
                                                   seed=run.seed)

@@ -12,6 +12,13 @@ do not overlap:
   :data:`MIN_SEEDS` finished seeds: with one or two runs an interval says nothing).
 
 The paper's own figures are :data:`PAPER_TABLE2` and :data:`PAPER_TABLE3`.
+
+Table 2 again (:func:`report_table`, issue 20) reads the runs that were scored on a report
+dataset by the one rule of :func:`hevbook.perception.calibration.score_predictor`: per dataset,
+frame and class, the grounded model beside the paper's variant and the true-pose ceiling, the
+map prior and the empty map, at 0.4 and at calibrated thresholds, on all cells and on visible
+cells, with the same intervals and verdicts. :func:`perception_table` keeps the first Table 2
+to the runs without a report and adds Table 2 again under ``"report"``.
 """
 
 from __future__ import annotations
@@ -168,13 +175,18 @@ def perception_table(results: list[dict]) -> dict:
     IoU at 0.4 and each class's, for HEV-CVT, the map prior and the empty map; held-out
     colours where a run has them; verdicts on the claim and on the moving classes.
 
+    Only the runs without a report dataset make this table (the first grid); those with one
+    make Table 2 again (:func:`report_table`), which comes with it under ``"report"``.
+
     Args:
         results: perception results (:func:`load_results`).
 
     Returns:
         ``{"rows": {dataset: {"env", "classes", "cells": {frame: ...}, "verdict", ...}},
-        "claim": verdict, "moving_classes": verdict, "runs": n}``.
+        "claim": verdict, "moving_classes": verdict, "runs": n, "report": Table 2 again}``.
     """
+    reported = [r for r in results if r.get("report")]
+    results = [r for r in results if not r.get("report")]
     rows: dict[str, dict] = {}
     for r in results:
         name, frame = r["run"]["dataset"]["name"], r["run"]["target"]
@@ -231,7 +243,212 @@ def perception_table(results: list[dict]) -> dict:
     return {"rows": rows, "claim": _overall([r["verdict"] for r in rows.values()]),
             "moving_classes": _overall([m["world_beats_ego"] for r in rows.values()
                                         for m in r["moving"].values()]),
+            "runs": len(results), "report": report_table(reported)}
+
+
+#: the models of a row of Table 2 again, as a run's ``variant`` names them
+#: (:class:`~hevbook.experiments.grid.PerceptionRun`), in the order the table shows them.
+VARIANTS = ("grounded", "paper", "true-pose")
+_VARIANT_OF_GROUNDING = {"estimated": "grounded", "none": "paper", "true": "true-pose"}
+#: what the markdown calls each variant and baseline.
+_PREDICTOR_NAMES = {"grounded": "HEV-CVT grounded", "paper": "HEV-CVT, paper's variant",
+                    "true-pose": "HEV-CVT, true pose", "prior": "map prior",
+                    "empty": "empty map"}
+#: the thresholds of Table 2 again: CVT's 0.4 and the calibrated per-class ones.
+REPORT_THRESHOLDS = ("0.4", "cal")
+#: the rule of Table 2 again's headline verdict: all cells, at 0.4 (the paper's).
+HEADLINE_RULE = "all@0.4"
+
+
+def _scores(block: dict, keys) -> dict:
+    """One run's report (or held-out) block as ``{cells: {who: {key: value}}}``."""
+    return {cells: {who: {k: block[who][cells].get(k) for k in keys}
+                    for who in ("model", "prior", "empty")}
+            for cells in block["cells"]}
+
+
+def _report_cell(runs: list[dict], keys, part: str = "report") -> dict:
+    """The intervals across seeds of one frame and variant (``part``: the report or the
+    held-out colours)."""
+    blocks = [r["report"] if part == "report" else r["report"]["heldout"] for r in runs]
+    cells = [c for c in blocks[0]["cells"] if all(c in b["cells"] for b in blocks)]
+    per_run = [_scores(b, keys) for b in blocks]
+    cell = {"seeds": sorted(r["run"]["seed"] for r in runs), "dataset": blocks[0]["dataset"],
+            "scores": {c: {who: {k: interval([p[c][who][k] for p in per_run]) for k in keys}
+                           for who in ("model", "prior", "empty")} for c in cells},
+            "thresholds": {c: {who: [b[who][c]["thresholds"] for b in blocks]
+                               for who in ("model", "prior")} for c in cells},
+            "pose": None}
+    if all(b.get("pose") for b in blocks):
+        cell["pose"] = {k: interval([b["pose"][k] for b in blocks])
+                        for k in ("metres", "degrees", "metres_mean", "within_cell")}
+    return cell
+
+
+def report_table(results: list[dict]) -> dict:
+    """Table 2 again, from the perception runs scored on a report dataset (the grounded grid):
+    per dataset (row), frame and variant (:data:`VARIANTS`), the model, the map prior and the
+    empty map at 0.4 and at calibrated thresholds (:data:`REPORT_THRESHOLDS`), on all cells and
+    on visible cells, pooled and per class, as intervals across seeds; the pose head's errors;
+    held-out colours where a run has them; and, for the grounded model, the verdicts of each
+    rule (``"all@0.4"``, ``"all@cal"``, ``"visible@0.4"``, ``"visible@cal"``): world-centric
+    against both ego frames (pooled and per moving class) and world-centric against the map
+    prior per moving class, decided as :func:`compare` decides.
+
+    Args:
+        results: perception results (:func:`load_results`); those without a ``report`` are
+            left out.
+
+    Returns:
+        ``{"rows": {dataset: {"env", "classes", "options", "frames": {frame: {variant:
+        {"seeds", "train_minutes", "scores": {cells: {who: {key: interval}}}, "thresholds",
+        "pose", "heldout"}}}, "verdicts": {rule: {"verdict", "why", "moving": {class: ...}}}}},
+        "claim": verdict, "moving_classes": verdict, "beats_prior": verdict, "runs": n}``;
+        the claims are those of :data:`HEADLINE_RULE`.
+    """
+    results = [r for r in results if r.get("report")]
+    rows: dict[str, dict] = {}
+    for r in results:
+        run = r["run"]
+        variant = _VARIANT_OF_GROUNDING[run.get("grounding", "none")]
+        row = rows.setdefault(run["dataset"]["name"], {
+            "env": run["dataset"]["env"], "classes": r["classes"],
+            "options": run["dataset"]["options"], "_runs": {}})
+        row["_runs"].setdefault((run["target"], variant), []).append(r)
+    for row in rows.values():
+        keys = [f"iou@{t}{suffix}" for t in REPORT_THRESHOLDS
+                for suffix in [""] + [f"/{c}" for c in row["classes"]]]
+        frames: dict[str, dict] = {}
+        for frame in FRAMES:
+            for variant in VARIANTS:
+                runs = row["_runs"].get((frame, variant))
+                if not runs:
+                    continue
+                cell = _report_cell(runs, keys)
+                cell["train_minutes"] = float(np.mean([r["report"]["train_minutes"]
+                                                       for r in runs]))
+                cell["heldout"] = (_report_cell(runs, keys, "heldout")
+                                   if all(r["report"].get("heldout") for r in runs) else None)
+                frames.setdefault(frame, {})[variant] = cell
+        del row["_runs"]
+        row["frames"] = frames
+        row["verdicts"] = _report_verdicts(frames, row["classes"])
+    headline = [r["verdicts"].get(HEADLINE_RULE) for r in rows.values()]
+    headline = [v for v in headline if v is not None]
+    return {"rows": rows, "claim": _overall([v["verdict"] for v in headline]),
+            "moving_classes": _overall([m["world_beats_ego"] for v in headline
+                                        for m in v["moving"].values()]),
+            "beats_prior": _overall([m["world_beats_prior"] for v in headline
+                                     for m in v["moving"].values()]),
             "runs": len(results)}
+
+
+def _report_verdicts(frames: dict, classes) -> dict:
+    """The grounded model's verdicts of every rule of a row of :func:`report_table`."""
+    def grounded(frame, cells, who, key):
+        cell = frames.get(frame, {}).get("grounded")
+        if cell is None or cells not in cell["scores"]:
+            return None
+        return cell["scores"][cells][who][key]
+
+    rules = sorted({c for f in frames.values() for v in f.values() for c in v["scores"]},
+                   key=["all", "visible"].index)
+    ego = [f for f in FRAMES if f != "world"]
+    out = {}
+    for cells in rules:
+        for t in REPORT_THRESHOLDS:
+            key = f"iou@{t}"
+            world = grounded("world", cells, "model", key)
+            others = {f: grounded(f, cells, "model", key) for f in ego}
+            moving = {}
+            for c in [c for c in classes if c not in STATIC_CLASSES]:
+                k = f"{key}/{c}"
+                w = grounded("world", cells, "model", k)
+                prior = grounded("world", cells, "prior", k)
+                frames_c = {f: grounded(f, cells, "model", k) for f in ego}
+                moving[c] = {"world_beats_prior": compare(w, [prior], True),
+                             "why_prior": explain(w, {"the map prior": prior}, True),
+                             "world_beats_ego": compare(w, list(frames_c.values()), True),
+                             "why_ego": explain(w, frames_c, True)}
+            out[f"{cells}@{t}"] = {"verdict": compare(world, list(others.values()), True),
+                                   "why": explain(world, others, True),
+                                   "p_world_better": {f: _p_improvement(world, o, True)
+                                                      for f, o in others.items()},
+                                   "moving": moving}
+    return out
+
+
+def _rule_name(rule: str) -> str:
+    cells, t = rule.split("@")
+    return f"{cells} cells, " + ("at 0.4" if t == "0.4" else "calibrated")
+
+
+def report_markdown(table: dict) -> str:
+    """Table 2 again as Markdown: IoU (%) per dataset, frame, class and predictor under each
+    rule, the pose head's errors, held-out colours, and the verdicts.
+
+    Args:
+        table: from :func:`report_table`.
+    """
+    rules = [f"{c}@{t}" for c in ("all", "visible") for t in REPORT_THRESHOLDS]
+    head = ("| dataset | frame | class | predictor | " + " | ".join(map(_rule_name, rules))
+            + " |")
+    lines = ["Table 2 again: IoU (%) on the reported half of each report dataset, thresholds "
+             "calibrated per class on its other half (IQM [95 % interval] (seeds))", "",
+             head, "|---" * (4 + len(rules)) + "|"]
+
+    def rows_of(part):
+        out = []
+        for name, row in table["rows"].items():
+            for frame, variants in row["frames"].items():
+                cells = {v: (c if part == "report" else c["heldout"])
+                         for v, c in variants.items()}
+                cells = {v: c for v, c in cells.items() if c is not None}
+                if not cells:
+                    continue
+                baseline = next(iter(cells.values()))  # the prior of the first variant's runs
+                label = name if part == "report" else f"{name} (held-out colours)"
+                for c in ["pooled"] + row["classes"]:
+                    suffix = "" if c == "pooled" else f"/{c}"
+                    shown = [(v, cell, "model") for v, cell in cells.items()] + [
+                        (who, baseline, who) for who in ("prior", "empty")]
+                    for predictor, cell, who in shown:
+                        values = [_fmt(cell["scores"].get(rule.split("@")[0], {}).get(who, {})
+                                       .get(f"iou@{rule.split('@')[1]}{suffix}"), 100)
+                                  for rule in rules]
+                        out.append(f"| {label} | {frame} | {c} | {_PREDICTOR_NAMES[predictor]} | "
+                                   + " | ".join(values) + " |")
+        return out
+
+    lines += rows_of("report")
+    held = rows_of("heldout")
+    if held:
+        lines += ["", "Held-out colours, by the same rule", "", head,
+                  "|---" * (4 + len(rules)) + "|"] + held
+    lines += ["", "Pose head (the grounded model; reported half; medians over the live agents "
+              "per run, then IQM across seeds)", "",
+              "| dataset | frame | variant | position error, m | heading error, degrees | "
+              "share within one map cell | training minutes |", "|---" * 7 + "|"]
+    for name, row in table["rows"].items():
+        for frame, variants in row["frames"].items():
+            for variant, cell in variants.items():
+                pose = cell["pose"] or {}
+                lines.append(f"| {name} | {frame} | {variant} | {_fmt(pose.get('metres'), 1, 2)}"
+                             f" | {_fmt(pose.get('degrees'))} | "
+                             f"{_fmt(pose.get('within_cell'), 1, 2)} | "
+                             f"{cell['train_minutes']:.1f} |")
+    lines += ["", f"Claim (grounded world-centric beats both ego frames, pooled, "
+              f"{_rule_name(HEADLINE_RULE)}): **{table['claim']}**; on the moving classes: "
+              f"**{table['moving_classes']}**; world-centric beats the map prior on the moving "
+              f"classes: **{table['beats_prior']}**.", ""]
+    for name, row in table["rows"].items():
+        for rule, v in row["verdicts"].items():
+            lines.append(f"* {name}, {_rule_name(rule)}: pooled **{v['verdict']}** "
+                         f"({v['why']}); " + "; ".join(
+                             f"{c}: world beats the map prior **{m['world_beats_prior']}** "
+                             f"({m['why_prior']}), beats the ego frames **{m['world_beats_ego']}**"
+                             f" ({m['why_ego']})" for c, m in v["moving"].items()))
+    return "\n".join(lines) + "\n"
 
 
 def marl_table(results: list[dict]) -> dict:
@@ -428,7 +645,9 @@ def _fmt(iv: dict | None, scale: float = 1.0, digits: int = 1) -> str:
 
 
 def perception_markdown(table: dict, per_class: bool = True) -> str:
-    """Table 2 as Markdown: pooled IoU (%) per frame beside the paper, then per class.
+    """Table 2 as Markdown: pooled IoU (%) per frame beside the paper, then per class; then
+    Table 2 again (:func:`report_markdown`) where the table holds runs with a report (without
+    any runs of the first grid, Table 2 again alone).
 
     Args:
         table: from :func:`perception_table`.
@@ -463,7 +682,11 @@ def perception_markdown(table: dict, per_class: bool = True) -> str:
             f"{c}: world beats the map prior **{m['world_beats_prior']}** ({m['why_prior']}), "
             f"beats the ego frames **{m['world_beats_ego']}** ({m['why_ego']})"
             for c, m in row["moving"].items()))
-    return "\n".join(lines) + "\n"
+    first = "\n".join(lines) + "\n"
+    again = table.get("report") or {}
+    if not again.get("rows"):
+        return first
+    return (first + "\n" if table["rows"] else "") + report_markdown(again)
 
 
 def marl_markdown(table: dict) -> str:
