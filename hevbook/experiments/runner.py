@@ -240,7 +240,7 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
     model, the map prior (through its soft map) and the empty map, at 0.4 and at per-class
     thresholds calibrated on its calibration half, on all cells and on the visible ones; with
     the pose head's errors there, for a model that estimates its poses; its held-out colours
-    the same way. The result keeps the ``validation`` block beside it, under ``report``.
+    the same way. The result holds these under ``report``, beside the ``validation`` block.
 
     Args:
         run: the :class:`~hevbook.experiments.grid.PerceptionRun`.
