@@ -284,8 +284,9 @@ class EfficientNetBackbone(nn.Module):
         channels: ``(channels at stride 8, channels at stride 16)``.
         strides: ``(8, 16)``.
         centre_offsets: ``stride - 1`` at each tap: TensorFlow's "same" padding pads a stride-2
-            convolution of an even input on the far side only, so output ``j`` is centred on
-            input ``2 j + 1`` (derived from the padding rule, not measured).
+            convolution on the far side only, so output ``j`` is centred on input ``2 j + 1``
+            (measured on EfficientNet-B0 with the squeeze-and-excitation gates off; the
+            padding is built for a 224-pixel image and kept at any input size).
     """
 
     strides = (8, 16)
@@ -559,7 +560,8 @@ class HEVCVT(nn.Module):
             self.pose_head = PoseHead(self.backbone.channels[1], _POSE_FEATURES,
                                       config.cameras_per_agent, world_half,
                                       hidden=config.pose_hidden)
-        half = (config.map_size[1] * config.cell_size / 2, config.map_size[0] * config.cell_size / 2)
+        half = (config.map_size[1] * config.cell_size / 2,
+                config.map_size[0] * config.cell_size / 2)
         self.register_buffer("half_extent", torch.tensor(half), persistent=False)
         self.register_buffer("queries_xy", query_centres((qh, qw), 8, config.cell_size)
                              if grounded else torch.zeros(0, 2), persistent=False)
@@ -630,9 +632,10 @@ class HEVCVT(nn.Module):
             raise ValueError(f"camera_valid must be ({B}, {N}), got {tuple(camera_valid.shape)}")
         camera_valid = camera_valid.bool()
         # a sample with no live camera would have nothing to attend to: let it attend to all
-        camera_valid = camera_valid | ~camera_valid.any(dim=1, keepdim=True)
         config = self.config
         cpa = config.cameras_per_agent
+        alive = agent_alive(camera_valid, cpa)  # the live agents, before the fallback
+        camera_valid = camera_valid | ~camera_valid.any(dim=1, keepdim=True)
         if config.grounding == "true":
             if true_poses is None or tuple(true_poses.shape) != (B, N // cpa, 3):
                 raise ValueError(f"a model with grounding='true' needs true_poses of shape "
@@ -651,9 +654,8 @@ class HEVCVT(nn.Module):
                 F.adaptive_avg_pool2d(features[1], _POSE_FEATURES), B)
         elif config.grounding == "true":
             world_poses = true_poses.to(images.dtype)
-        map_poses = alive = None
+        map_poses = None
         if world_poses is not None:  # the attention's geometry follows the poses, not their loss
-            alive = agent_alive(camera_valid, cpa)
             map_poses = to_map_frame(world_poses.detach(), reference_agents(camera_valid, cpa),
                                      config.map_frame, config.forward_offset)
             cams = camera_poses(map_poses, cpa)

@@ -269,6 +269,9 @@ def model_probabilities(model: HEVCVT):
         poses the model grounded its attention in (``None`` for the paper's variant).
     """
     def predict(batch):
+        if model.config.grounding == "true" and "world_poses" not in batch:
+            raise ValueError("a model with grounding='true' needs each batch's recorded poses: "
+                             "open the dataset with include_poses=True")
         b = to_device(batch, next(model.parameters()).device)
         out = model.predict(b["images"], b["intrinsics"], b["rotations"], b["camera_valid"],
                             b["world_poses"] if model.config.grounding == "true" else None)
@@ -320,6 +323,11 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
     if visible_cells:
         dataset.require_visibility("visible_cells=True")
     model = predictor if isinstance(predictor, HEVCVT) else getattr(predictor, "model", None)
+    if (model is not None and model.config.grounding != "none"
+            and model.config.map_frame != dataset.target):
+        raise ValueError(f"this grounded model predicts {model.config.map_frame!r} maps, the "
+                         f"dataset's target is {dataset.target!r}; open it with "
+                         f"target={model.config.map_frame!r}")
     if isinstance(predictor, HEVCVT):
         predictor = model_probabilities(predictor)
     was_training = model.training if model is not None else False
@@ -583,11 +591,13 @@ def train_perception(config: PerceptionTrainConfig, resume: bool = False, progre
                     batch = to_device(collate([training_item(i, epoch) for i in order[
                         b * config.batch_size:(b + 1) * config.batch_size]]), device)
                     grounding = config.model.grounding
-                    prediction = model.predict(batch["images"], batch["intrinsics"], batch["rotations"],
-                                        batch["camera_valid"],
-                                        batch["world_poses"] if grounding == "true" else None)
+                    prediction = model.predict(
+                        batch["images"], batch["intrinsics"], batch["rotations"],
+                        batch["camera_valid"],
+                        batch["world_poses"] if grounding == "true" else None)
                     loss = sigmoid_focal_loss(
-                        prediction["logits"], batch["target"], config.focal_gamma, config.focal_alpha,
+                        prediction["logits"], batch["target"], config.focal_gamma,
+                        config.focal_alpha,
                         mask=batch["visible"].unsqueeze(1) if config.loss_cells == "visible"
                         else None)
                     if grounding == "estimated":
