@@ -37,8 +37,9 @@ from torch import nn
 #: where the estimated pose comes from: nowhere (the paper's variant), the pose head, or the
 #: recorded true pose (the ceiling a learned pose can reach; analysis only).
 GROUNDINGS = ("none", "estimated", "true")
-#: the geometric forms the grounding can feed into the attention.
-GEOMETRIES = ("bearing", "range", "cvt")
+#: the geometric forms the grounding can use: three in the attention, and the floor projection
+#: of the image features into the map (``"ipm"``).
+GEOMETRIES = ("bearing", "range", "cvt", "ipm")
 #: the map frames a grounded model can predict.
 MAP_FRAMES = ("world", "ego", "ego_forward")
 #: rays whose downward component is below this never meet the floor within sight.
@@ -255,6 +256,58 @@ def attention_geometry(queries_xy: torch.Tensor, poses: torch.Tensor, rays: torc
     return flat(bearing), flat(rng)
 
 
+def floor_sampling_grid(map_hw: tuple[int, int], cell_size: float, poses: torch.Tensor,
+                        intrinsics: torch.Tensor, rotations: torch.Tensor, camera_height: float,
+                        image_hw: tuple[int, int], receptive_field: tuple[int, float],
+                        feature_hw: tuple[int, int]):
+    """Where each camera sees the floor under every map cell: inverse perspective mapping.
+
+    The centre of every map cell, on the floor (``z = 0``), is moved into each camera's frame
+    by the camera's pose, projected by its ``K``, and expressed in the coordinates of a feature
+    map whose pixel ``j`` looks through image pixel ``stride * j + offset``.
+
+    Args:
+        map_hw: ``(rows, columns)`` of the map.
+        cell_size: metres per cell.
+        poses: ``(B, N, 3)`` camera poses in the map's frame.
+        intrinsics: ``(B, N, 3, 3)``.
+        rotations: ``(B, N, 3, 3)`` camera to body.
+        camera_height: metres above the floor.
+        image_hw: ``(H, W)`` of the images ``K`` refers to.
+        receptive_field: ``(stride, offset)`` of the feature map.
+        feature_hw: ``(h, w)`` of the feature map.
+
+    Returns:
+        ``(grid, seen)``: ``(B * N, rows, columns, 2)`` coordinates for
+        :func:`torch.nn.functional.grid_sample` (``align_corners=False``), and bool
+        ``(B, N, rows, columns)``, whether the cell's floor point lies in front of the camera
+        and inside its image.
+    """
+    H, W = map_hw
+    B, N = poses.shape[:2]
+    device, dtype = poses.device, poses.dtype
+    right = ((torch.arange(W, device=device, dtype=dtype) + 0.5) - W / 2) * cell_size
+    up = (H / 2 - (torch.arange(H, device=device, dtype=dtype) + 0.5)) * cell_size
+    dr = (right.view(1, 1, 1, W) - poses[..., 0, None, None]).expand(B, N, H, W)
+    du = (up.view(1, 1, H, 1) - poses[..., 1, None, None]).expand(B, N, H, W)
+    c, s = torch.cos(poses[..., 2, None, None]), torch.sin(poses[..., 2, None, None])
+    body = torch.stack([c * dr + s * du, -s * dr + c * du,
+                        torch.full_like(dr, -camera_height)], dim=-1)  # (B, N, H, W, 3)
+    cam = torch.einsum("bnji,bnhwj->bnhwi", rotations, body)  # R^T: body -> camera
+    z = cam[..., 2]
+    front = z > 0.05
+    zs = torch.where(front, z, torch.ones_like(z))
+    pix = torch.einsum("bnij,bnhwj->bnhwi", intrinsics, cam / zs.unsqueeze(-1))
+    u, v = pix[..., 0], pix[..., 1]
+    (img_h, img_w), (h, w) = image_hw, feature_hw
+    seen = front & (u >= -0.5) & (u <= img_w - 0.5) & (v >= -0.5) & (v <= img_h - 0.5)
+    stride, offset = receptive_field
+    gx = ((u - offset) / stride + 0.5) / w * 2 - 1
+    gy = ((v - offset) / stride + 0.5) / h * 2 - 1
+    grid = torch.stack([gx, gy], dim=-1).clamp(-2.0, 2.0)
+    return grid.reshape(B * N, H, W, 2), seen
+
+
 def agent_splat(map_poses: torch.Tensor, alive: torch.Tensor, map_hw: tuple[int, int],
                 cell_size: float, sigma_cells: float = 1.0) -> torch.Tensor:
     """Each live agent's position drawn as a Gaussian on the map, with its heading.
@@ -284,5 +337,6 @@ def agent_splat(map_poses: torch.Tensor, alive: torch.Tensor, map_hw: tuple[int,
 
 
 __all__ = ["GEOMETRIES", "GROUNDINGS", "MAP_FRAMES", "PoseHead", "agent_alive", "agent_splat",
-           "attention_geometry", "camera_poses", "map_rays", "pose_errors", "pose_loss",
+           "attention_geometry", "camera_poses", "floor_sampling_grid", "map_rays",
+           "pose_errors", "pose_loss",
            "query_centres", "reference_agents", "to_map_frame", "wrap_angle"]

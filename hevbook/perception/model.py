@@ -50,8 +50,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .grounding import (GEOMETRIES, GROUNDINGS, MAP_FRAMES, PoseHead, agent_alive, agent_splat,
-                        attention_geometry, camera_poses, map_rays, query_centres,
-                        reference_agents, to_map_frame)
+                        attention_geometry, camera_poses, floor_sampling_grid, map_rays,
+                        query_centres, reference_agents, to_map_frame)
 
 #: the backbones :class:`HEVCVTConfig` accepts.
 BACKBONES = ("cnn",) + tuple(f"efficientnet-b{i}" for i in range(8))
@@ -59,6 +59,8 @@ BACKBONES = ("cnn",) + tuple(f"efficientnet-b{i}" for i in range(8))
 RAY_CENTRES = ("receptive_field", "cell")
 #: the grid the pose head pools each camera's stride-16 features to (rows, columns).
 _POSE_FEATURES = (4, 8)
+#: channels of the floor projection's encoder.
+_FLOOR_CHANNELS = 16
 #: fields added after the first models were saved, with the value an older config means.
 _SAVED_BEFORE = {"ray_centres": "cell"}
 
@@ -247,6 +249,8 @@ class SmallCNN(nn.Module):
 
     strides = (8, 16)
     centre_offsets = (0.0, 0.0)
+    #: the stride-4 tap's ``(stride, centre offset)`` (for the floor projection).
+    fine_tap = (4, 0.0)
 
     def __init__(self, width: int = 32):
         super().__init__()
@@ -256,18 +260,21 @@ class SmallCNN(nn.Module):
                                     _conv_bn_relu(2 * w, 2 * w))
         self.stage16 = nn.Sequential(_conv_bn_relu(2 * w, 4 * w, 2), _conv_bn_relu(4 * w, 4 * w))
         self.channels = (2 * w, 4 * w)
+        self.fine_channels = w
 
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """Features at strides 8 and 16.
+    def forward(self, x: torch.Tensor, fine: bool = False) -> list[torch.Tensor]:
+        """Features at strides 8 and 16 (and 4).
 
         Args:
             x: images ``(N, 3, H, W)`` in [0, 1].
+            fine: also return the stride-4 features (``width`` channels), last.
 
         Returns:
-            ``[features at stride 8, features at stride 16]``.
+            ``[features at stride 8, features at stride 16]`` (``+ [stride 4]``).
         """
-        f8 = self.stage8(x)
-        return [f8, self.stage16(f8)]
+        f4 = self.stage8[:3](x)
+        f8 = self.stage8[3:](f4)
+        return [f8, self.stage16(f8)] + ([f4] if fine else [])
 
 
 class EfficientNetBackbone(nn.Module):
@@ -291,6 +298,7 @@ class EfficientNetBackbone(nn.Module):
 
     strides = (8, 16)
     centre_offsets = (7.0, 15.0)
+    fine_tap = (8, 7.0)
 
     def __init__(self, name: str = "efficientnet-b4"):
         super().__init__()
@@ -315,15 +323,18 @@ class EfficientNetBackbone(nn.Module):
         self.blocks = nn.ModuleList(net._blocks[:taps[16] + 1])
         self.taps = (taps[8], taps[16])
         self.channels = (int(channels[8]), int(channels[16]))
+        self.fine_channels = self.channels[0]
 
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+    def forward(self, x: torch.Tensor, fine: bool = False) -> list[torch.Tensor]:
         """Features at strides 8 and 16.
 
         Args:
             x: images ``(N, 3, H, W)`` in [0, 1].
+            fine: also return the features the floor projection samples, last (here the
+                stride-8 ones again, :attr:`fine_tap`).
 
         Returns:
-            ``[features at stride 8, features at stride 16]``.
+            ``[features at stride 8, features at stride 16]`` (``+ [stride 8]``).
         """
         x = self.stem(x)
         out = []
@@ -332,7 +343,7 @@ class EfficientNetBackbone(nn.Module):
             x = block(x, drop_connect_rate=rate)
             if idx in self.taps:
                 out.append(x)
-        return out
+        return out + ([out[0]] if fine else [])
 
 
 def ray_directions(intrinsics: torch.Tensor, rotations: torch.Tensor, image_hw: tuple[int, int],
@@ -549,8 +560,15 @@ class HEVCVT(nn.Module):
                                       _DecoderBlock(c2, c3, dim)])
         grounded = config.grounding != "none"
         self.splat = grounded and config.agent_splat
-        self.head = nn.Sequential(nn.Conv2d(c3 + (3 if self.splat else 0), c3, 3, padding=1,
-                                            bias=False),
+        self.floor = None
+        if grounded and "ipm" in config.geometry:  # the floor projection's own small encoder
+            self.floor = nn.Sequential(
+                nn.Conv2d(self.backbone.fine_channels + 1, _FLOOR_CHANNELS, 3, padding=1,
+                          bias=False), nn.BatchNorm2d(_FLOOR_CHANNELS), nn.ReLU(inplace=True),
+                nn.Conv2d(_FLOOR_CHANNELS, _FLOOR_CHANNELS, 3, padding=2, dilation=2,
+                          bias=False), nn.BatchNorm2d(_FLOOR_CHANNELS), nn.ReLU(inplace=True))
+        extra = (3 if self.splat else 0) + (_FLOOR_CHANNELS if self.floor is not None else 0)
+        self.head = nn.Sequential(nn.Conv2d(c3 + extra, c3, 3, padding=1, bias=False),
                                   nn.BatchNorm2d(c3), nn.ReLU(inplace=True),
                                   nn.Conv2d(c3, config.classes, 1))
         world_half = (config.world_map_size[1] * config.cell_size / 2,
@@ -565,6 +583,25 @@ class HEVCVT(nn.Module):
         self.register_buffer("half_extent", torch.tensor(half), persistent=False)
         self.register_buffer("queries_xy", query_centres((qh, qw), 8, config.cell_size)
                              if grounded else torch.zeros(0, 2), persistent=False)
+
+    def _floor_features(self, fine: torch.Tensor, cams: torch.Tensor, intrinsics: torch.Tensor,
+                        rotations: torch.Tensor, camera_valid: torch.Tensor,
+                        image_hw: tuple[int, int]) -> torch.Tensor:
+        """The fine image features projected onto the floor of every map cell, averaged over
+        the live cameras that see it, with the share of cameras that do, through
+        :attr:`floor`."""
+        config = self.config
+        B, N = cams.shape[:2]
+        grid, seen = floor_sampling_grid(config.map_size, config.cell_size, cams, intrinsics,
+                                         rotations, config.camera_height, image_hw,
+                                         self.backbone.fine_tap, tuple(fine.shape[-2:]))
+        sampled = F.grid_sample(fine, grid, mode="bilinear", padding_mode="zeros",
+                                align_corners=False)  # (B * N, C, rows, columns)
+        weight = (seen & camera_valid[:, :, None, None]).to(sampled.dtype)  # (B, N, rows, cols)
+        sampled = sampled.view(B, N, *sampled.shape[1:]) * weight.unsqueeze(2)
+        count = weight.sum(1)  # (B, rows, columns)
+        mean = sampled.sum(1) / count.clamp(min=1.0).unsqueeze(1)
+        return self.floor(torch.cat([mean, (count / N).unsqueeze(1)], dim=1))
 
     def parameter_count(self) -> int:
         """Trainable parameters.
@@ -644,7 +681,9 @@ class HEVCVT(nn.Module):
         elif true_poses is not None:
             raise ValueError(f"true_poses given to a model with grounding="
                              f"{config.grounding!r}; only grounding='true' takes a pose")
-        features = self.backbone(images.flatten(0, 1))
+        floor = self.floor is not None and config.grounding != "none"
+        features = self.backbone(images.flatten(0, 1), fine=True) if floor \
+            else self.backbone(images.flatten(0, 1))
         camera_keys = self.camera_embed(rotations.flatten(-2))  # (B, N, dim)
         if self.rig_embed is not None:
             camera_keys = camera_keys + self.rig_embed
@@ -681,7 +720,11 @@ class HEVCVT(nn.Module):
         encoded, y = x, x
         for block in self.decoder:
             y = block(y, encoded)
+        extras = [y]
         if self.splat:
-            y = torch.cat([y, agent_splat(map_poses, alive, config.map_size, config.cell_size)],
-                          dim=1)
+            extras.append(agent_splat(map_poses, alive, config.map_size, config.cell_size))
+        if floor:
+            extras.append(self._floor_features(features[-1], cams, intrinsics, rotations,
+                                               camera_valid, (H, W)))
+        y = torch.cat(extras, dim=1) if len(extras) > 1 else y
         return {"logits": self.head(y), "world_poses": world_poses}
