@@ -39,6 +39,7 @@ from ..data.dataset import DatasetShuffleSampler
 from ..data.format import TARGET_FRAMES, write_atomic
 from .losses import sigmoid_focal_loss
 from .metrics import THRESHOLDS, IoUMeter
+from .checkpoints import expand_state_dict
 from .grounding import agent_alive, pose_errors, pose_loss
 from .model import HEVCVT, HEVCVTConfig
 
@@ -438,8 +439,7 @@ def load_model(run_dir: str, file: str = MODEL_NAME) -> HEVCVT:
     state = torch.load(os.path.join(run_dir, file), map_location="cpu", weights_only=True)
     if file == CHECKPOINT_NAME:
         state = state["model"]
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v
-                           for k, v in state.items()})
+    model.load_state_dict(expand_state_dict(state))  # float16 or compact shipped copies too
     return model.eval()
 
 
