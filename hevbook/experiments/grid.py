@@ -20,7 +20,9 @@ marl               MA-POCA teams for each env, frame and seed on a preset of the
                    with the arena fixed
 loop               the world-frame teams of ``marl`` acting on HEV-CVT's predicted map, beside
                    the same teams on the ground-truth grid; the model is trained on scenes of
-                   the teams' own preset
+                   the teams' own preset. Each team also acts on the maps of a grounded model
+                   (``grounding="estimated"``, trained on many short episodes of that preset
+                   and scored on a report set of it, as the grounded grid's runs are)
 =================  ==========================================================================
 
 Order: Push Block first, both tables, then Dungeon Escape, then Planar Construction; within an
@@ -248,8 +250,14 @@ class LoopRun:
         profile: the grid's profile.
         team: the :class:`MarlRun` whose team plays (world frame).
         perception: the :class:`PerceptionRun` whose model predicts the map (world target, on
-            scenes of the team's preset).
+            scenes of the team's preset): the paper's variant, or a grounded model
+            (``grounding="estimated"``, with a report dataset); never the true-pose ceiling,
+            which would need the simulator's poses.
         episodes: evaluation episodes per variant (the same seeds for every variant).
+
+    Raises:
+        ValueError: a perception run of another target than the world, or one with
+            ``grounding="true"``.
     """
 
     profile: str
@@ -258,9 +266,25 @@ class LoopRun:
     episodes: int = 100
     kind: str = field(default="loop", init=False)
 
+    def __post_init__(self):
+        if self.perception.target != "world":
+            raise ValueError(f"a closed-loop team acts on a world-centric map; its perception "
+                             f"run {self.perception.id!r} predicts {self.perception.target!r}")
+        if self.perception.grounding == "true":
+            raise ValueError(f"the closed loop gives its model camera images only; "
+                             f"{self.perception.id!r} has grounding='true' (it reads the "
+                             f"recorded poses); allowed: 'none', 'estimated'")
+
     @property
     def id(self) -> str:
-        return f"loop/{self.team.cell}/seed{self.team.seed}"
+        """``loop/CELL/seedK``, with ``grounded/`` before the seed for a grounded model."""
+        return (f"loop/{self.team.cell}/{GROUNDING_IDS[self.perception.grounding]}"
+                f"seed{self.team.seed}")
+
+    @property
+    def variant(self) -> str:
+        """The model's grounding as the tables name it: ``"paper"`` or ``"grounded"``."""
+        return self.perception.variant
 
     @property
     def env(self) -> str:
@@ -346,7 +370,12 @@ _DATASET_SEEDS = {"push_block-fixed": 10_000, "push_block-rotated": 20_000,
                   "dungeon_escape-fixed-short-report": 72_000,
                   "dungeon_escape-rotated-short-report": 73_000,
                   "planar_construction-short-report": 74_000,
-                  "planar_construction-heldout-colours-short": 75_000}
+                  "planar_construction-heldout-colours-short": 75_000,
+                  "loop-short": 90_000, "loop-short-report": 96_000}
+#: the spacing of the grounded closed loop's datasets between envs (:func:`loop_grid`): env
+#: ``k`` of :data:`ENV_ORDER` records its training set from ``loop-short + 2,000 k`` (2,000
+#: episodes at most) and its report set from ``loop-short-report + 1,000 k`` (400).
+_LOOP_SHORT_SPACING = {"loop-short": 2_000, "loop-short-report": 1_000}
 
 #: the short-episode training sets of the grounded grid: name -> (env, options), in grid order.
 SHORT_DATASETS = {
@@ -571,7 +600,14 @@ _REWARD_OPTIONS = ("max_steps", "shaping")
 def loop_grid(profile: str) -> list[LoopRun]:
     """The closed-loop runs of a profile: every world-frame team of the MARL grid (rotated
     arena) of the envs in :data:`LOOP_ENVS`, each with the one model trained on its preset's
-    scenes.
+    scenes, then again with the one grounded model of its env (``loop/ENV/grounded/seedK``).
+
+    The grounded model (:data:`GROUNDED_GEOMETRY`, :func:`grounded_settings`, world target,
+    seed 0) is trained on many short episodes of the team's own preset (the grounded grid's
+    episodes and decisions, visibility and occlusion on, the same image size) and scored on a
+    report set of that preset, as the grounded grid's runs are; its datasets' seeds lie apart
+    from every other dataset's (``loop-short`` and ``loop-short-report`` of the seeds, a
+    few thousand apart between envs).
 
     Args:
         profile: ``"ci"``, ``"book"`` or ``"paper"``.
@@ -596,10 +632,35 @@ def loop_grid(profile: str) -> list[LoopRun]:
                               _DATASET_SEEDS["loop"] + 1000 * ENV_ORDER.index(env),
                               tuple(s["image"]))
         model = PerceptionRun(profile, dataset, "world", 0, s["steps"], backbone=s["backbone"])
+        grounded = _loop_grounded_model(profile, env, name, options)
         for team in marl_grid(profile):
             if team.env == env and team.frame == "world" and team.arena != "fixed":
-                runs.append(LoopRun(profile, team, model, s["loop_episodes"]))
+                runs += [LoopRun(profile, team, model, s["loop_episodes"]),
+                         LoopRun(profile, team, grounded, s["loop_episodes"])]
     return runs
+
+
+def _loop_grounded_model(profile: str, env: str, name: str, options: dict) -> PerceptionRun:
+    """The grounded model of an env's closed loop (:func:`loop_grid`): ``name`` names the
+    team's preset, ``options`` are its env options."""
+    s = _SCALE[profile]
+    k = ENV_ORDER.index(env)
+    scene = {key: v for key, v in options.items() if key not in _REWARD_OPTIONS}
+    # the preset's own decision limit where it has one (episode_steps of each episode recorded)
+    limit = int(options["max_steps"]) if "max_steps" in options else None
+
+    def spec(suffix, episodes):
+        seed_name = "loop" + suffix
+        return DatasetSpec(f"{name}{suffix}", env, dict(scene), episodes, limit,
+                           _DATASET_SEEDS[seed_name] + _LOOP_SHORT_SPACING[seed_name] * k,
+                           tuple(s["image"]), episode_steps=s["short_decisions"],
+                           visibility=True, occlusion=True)
+
+    return PerceptionRun(profile, spec("-short", s["short_episodes"]), "world", 0,
+                         s["grounded_steps"], backbone=s["backbone"], grounding="estimated",
+                         geometry=GROUNDED_GEOMETRY,
+                         report=spec("-short-report", s["report_episodes"]),
+                         settings=grounded_settings(profile, env))
 
 
 def grid(kind: str, profile: str, only: str | None = None) -> list:
@@ -714,26 +775,50 @@ def grid_cost(profile: str) -> dict:
     Returns:
         ``{"runs": {kind: n}, "cpu_hours": {part: hours}, "total_cpu_hours"}`` (``runs``'s
         ``perception`` counts both perception grids, ``grounded`` the second); the parts are
-        ``perception`` (the first grid), ``grounded`` (:func:`grounded_grid`), ``loop``,
-        ``marl`` and ``datasets`` (every recording).
+        ``perception`` (the first grid), ``grounded`` (:func:`grounded_grid`), ``loop`` (the
+        closed loop on the paper variant's maps: its models and its play), ``loop_grounded``
+        (the same teams on the grounded models' maps: those models, their recordings and the
+        play; counted apart, as ``grounded`` is, being issue 20's), ``marl`` and ``datasets``
+        (every other recording). ``runs`` also counts ``loop`` and ``loop_grounded`` runs.
     """
     grounded = grounded_grid(profile)
     perception = perception_grid(profile)[:-len(grounded) or None]
     marl = marl_grid(profile)
-    models = {r.perception.id: r.perception for r in loop_grid(profile)}
-    record = sum(d.episodes * d.decisions * (_COST["visibility_record_factor"]
-                                             if d.visibility else 1.0)
-                 for d in datasets(profile).values())
-    record += sum(m.dataset.episodes * m.dataset.decisions for m in models.values())
-    # at most: every evaluation episode of the predicted variant (the one that renders) played
-    # to the preset's limit
-    loop = sum(r.episodes * r.perception.dataset.max_steps
-               for r in loop_grid(profile)) * _COST["loop_decision_s"]
+    loops = loop_grid(profile)
+    loop_parts = {}
+    for part, variant in (("loop", "paper"), ("loop_grounded", "grounded")):
+        runs = [r for r in loops if r.variant == variant]
+        models = {r.perception.id: r.perception for r in runs}
+        # at most: every evaluation episode of the predicted variant (the one that renders)
+        # played to the team's decision limit
+        play = sum(r.episodes * _episode_limit(r.team.env, r.team.preset)
+                   for r in runs) * _COST["loop_decision_s"]
+        loop_parts[part] = (runs, models, sum(map(training_cost, models.values())) + play)
+
+    def recording(specs):
+        return sum(d.episodes * d.decisions * (_COST["visibility_record_factor"]
+                                               if d.visibility else 1.0)
+                   for d in specs) * _COST["record_sample_s"]
+
+    paper_models = loop_parts["loop"][1].values()
+    grounded_models = loop_parts["loop_grounded"][1].values()
+    record = recording(list(datasets(profile).values()) + [m.dataset for m in paper_models])
     hours = {"perception": sum(map(training_cost, perception)) / 3600,
              "grounded": sum(map(training_cost, grounded)) / 3600,
-             "loop": (sum(map(training_cost, models.values())) + loop) / 3600,
+             "loop": loop_parts["loop"][2] / 3600,
+             "loop_grounded": (loop_parts["loop_grounded"][2] + recording(
+                 [d for m in grounded_models for d in (m.dataset, m.report)])) / 3600,
              "marl": sum(map(training_cost, marl)) / 3600,
-             "datasets": record * _COST["record_sample_s"] / 3600}
+             "datasets": record / 3600}
     return {"runs": {"perception": len(perception) + len(grounded), "grounded": len(grounded),
-                     "marl": len(marl)},
+                     "marl": len(marl), "loop": len(loops),
+                     "loop_grounded": len(loop_parts["loop_grounded"][0])},
             "cpu_hours": hours, "total_cpu_hours": sum(hours.values())}
+
+
+def _episode_limit(env: str, preset: str | None) -> int:
+    """The decision limit of an env on a preset (the preset's ``max_steps``, else the env's)."""
+    from ..envs import ENVS
+
+    options = _preset_options(env, preset)
+    return int(options.get("max_steps", ENVS[env].OPTIONS["max_steps"].default))
