@@ -87,3 +87,64 @@ def test_a_team_on_the_predicted_map_plays_and_its_maps_are_scored():
                              variants=("oracle",))
     with pytest.raises(ValueError, match="unknown variant 'x'; allowed: 'predicted', 'blind'"):
         ClosedLoopTeam(team, model, env, _classes(env), (48, 24), variant="x")
+
+
+def _grounded_model(env, cameras, grounding="estimated", **extra):
+    torch.manual_seed(0)
+    return HEVCVT(HEVCVTConfig(classes=len(env.GT_CHANNELS), n_cameras=cameras, cnn_width=8,
+                               dim=32, heads=2, head_dim=16, camera_hidden=16,
+                               decoder_channels=(16, 16, 8), grounding=grounding,
+                               geometry=("bearing", "range"), **extra))
+
+
+def test_a_grounded_model_drives_the_loop_from_the_camera_images_alone(monkeypatch):
+    env = hevbook.make_env("push_block", preset="tiny")
+    model = _grounded_model(env, cameras=4)
+    calls = []
+    predict = model.predict
+
+    def spy(images, intrinsics, rotations, camera_valid=None, true_poses=None):
+        calls.append(true_poses)
+        return predict(images, intrinsics, rotations, camera_valid, true_poses)
+
+    monkeypatch.setattr(model, "predict", spy)
+    team = constant_policy("push_block")
+    loop = ClosedLoopTeam(team, model, env, _classes(env), (48, 24))
+    obs, _ = env.reset(seed=1)
+    model.eval()
+    first = loop.predict_map()
+    assert calls == [None]  # no pose reached the model
+    # the simulator's poses change, the camera images stay: the map stays (the model reads
+    # its agents' poses from the images only)
+    images = loop.camera_images()
+    monkeypatch.setattr(loop, "camera_images", lambda: images)
+    before = env.agent_poses().copy()
+    for _ in range(3):
+        obs, *_ = env.step(team(env, obs))
+    assert np.abs(env.agent_poses() - before).max() > 0.05  # the agents moved
+    np.testing.assert_array_equal(loop.predict_map(), first)
+    assert calls == [None, None]
+    monkeypatch.undo()
+    out = evaluate_closed_loop(env, lambda s: team, model, _classes(env), (48, 24), episodes=1,
+                               seed=7)
+    assert set(out) == {"ground_truth", "predicted", "blind"}
+    assert 0.0 <= out["predicted"]["map_iou"]["iou@0.4"] <= 1.0
+
+
+def test_the_loop_refuses_the_true_pose_ceiling_and_other_frames_maps():
+    env = hevbook.make_env("push_block", preset="tiny")
+    team = constant_policy("push_block")
+    ceiling = _grounded_model(env, cameras=4, grounding="true")
+    with pytest.raises(ValueError, match="a model with grounding='true' reads the simulator's "
+                                         "recorded poses.*allowed: grounding 'none' or "
+                                         "'estimated'"):
+        ClosedLoopTeam(team, ceiling, env, _classes(env), (48, 24))
+    played = []
+    with pytest.raises(ValueError, match="grounding='true'"):  # before any episode is played
+        evaluate_closed_loop(env, lambda s: played.append(s) or team, ceiling, _classes(env),
+                             (48, 24), 1, 7)
+    assert played == []
+    ego = _grounded_model(env, cameras=4, map_frame="ego")
+    with pytest.raises(ValueError, match="predicts 'ego' maps; the closed loop's team acts on "
+                                         "world-frame maps"):
+        ClosedLoopTeam(team, ego, env, _classes(env), (48, 24))

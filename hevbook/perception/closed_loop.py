@@ -23,6 +23,12 @@ How a predicted map becomes an observation (a design; the paper gives only the t
 * everything else comes from the simulator: ``self`` (the one pose-like input, as above), and the
   static or given parts of the scene that the model is not asked for (walls; Dungeon Escape's door
   and portal; Planar Construction's target points).
+
+Which models: the paper's variant (``grounding="none"``) and the grounded model
+(``grounding="estimated"``), both given camera images, intrinsics, rotations and which cameras
+are live, never a pose: the grounded model estimates its agents' poses from its own cameras. The
+true-pose ceiling (``grounding="true"``) reads the recorded poses and is refused
+(:func:`check_loop_model`), as is a model that predicts another frame's maps.
 """
 
 from __future__ import annotations
@@ -56,6 +62,28 @@ def pool_to_grid(occupancy: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
                          f"whose sides are whole multiples of the grid's")
     blocks = occupancy.reshape(c, h, H // h, w, W // w)
     return blocks.max(axis=(2, 4)).astype(np.float32)
+
+
+def check_loop_model(model) -> None:
+    """Check that a model can drive the closed loop: it is given nothing but camera images, so
+    it must not need a pose, and the team reads a world-centric map.
+
+    Args:
+        model: a :class:`~hevbook.perception.model.HEVCVT`.
+
+    Raises:
+        ValueError: a model with ``grounding="true"`` (the true-pose ceiling, analysis only),
+            or one whose map frame is not the world.
+    """
+    config = model.config
+    if config.grounding == "true":
+        raise ValueError("a model with grounding='true' reads the simulator's recorded poses; "
+                         "the closed loop gives a model camera images only; allowed: "
+                         "grounding 'none' or 'estimated'")
+    if config.grounding != "none" and config.map_frame != "world":
+        raise ValueError(f"this grounded model predicts {config.map_frame!r} maps; the closed "
+                         f"loop's team acts on world-frame maps (a model trained with "
+                         f"target='world')")
 
 
 def _channel_value(channel) -> float:
@@ -137,7 +165,8 @@ class ClosedLoopTeam:
             cameras are not rendered).
 
     Raises:
-        ValueError: a bad variant or threshold.
+        ValueError: a bad variant or threshold, or a model the loop cannot drive
+            (:func:`check_loop_model`).
     """
 
     def __init__(self, team, model, env, classes, image_size, threshold: float = THRESHOLD,
@@ -149,6 +178,7 @@ class ClosedLoopTeam:
             raise ValueError(f"unknown variant {variant!r}; allowed: 'predicted', 'blind'")
         if not 0.0 < float(threshold) < 1.0:
             raise ValueError(f"threshold must lie in (0, 1), got {threshold!r}")
+        check_loop_model(model)
         self.team, self.model, self.env = team, model, env
         self.threshold, self.variant = float(threshold), variant
         self.observer = PredictedMapObserver(env, classes)
@@ -180,7 +210,8 @@ class ClosedLoopTeam:
         return x.unsqueeze(0), torch.from_numpy(valid).unsqueeze(0)
 
     def predict_map(self) -> np.ndarray:
-        """The thresholded map of the current scene, ``(classes, H, W)`` uint8."""
+        """The thresholded map of the current scene, ``(classes, H, W)`` uint8, from the camera
+        images alone (no pose is passed: a grounded model estimates its own)."""
         images, valid = self.camera_images()
         device = next(self.model.parameters()).device
         with torch.no_grad():
@@ -218,7 +249,8 @@ def evaluate_closed_loop(env, make_team, model, classes, image_size, episodes: i
         episodes' decisions and per class.
 
     Raises:
-        ValueError: an unknown variant.
+        ValueError: an unknown variant, or a model the loop cannot drive
+            (:func:`check_loop_model`; before any episode is played).
     """
     from ..marl.evaluate import evaluate_policy_factory
     from .metrics import IoUMeter
@@ -226,6 +258,7 @@ def evaluate_closed_loop(env, make_team, model, classes, image_size, episodes: i
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise ValueError(f"unknown variants {unknown}; allowed: {list(VARIANTS)}")
+    check_loop_model(model)
     was_training = model.training
     model.eval()
     out = {}
