@@ -1,6 +1,7 @@
 """The experiment grids, their runner and their tables."""
 
 import dataclasses
+import importlib
 import json
 import os
 import shutil
@@ -12,7 +13,8 @@ import pytest
 from hevbook import experiments
 from hevbook.cli import main
 from hevbook.experiments import tables
-from hevbook.experiments.grid import ENV_ORDER, LOOP_ENVS, grounded_grid
+from hevbook.experiments.grid import (ENV_ORDER, GROUNDED_GEOMETRY, LOOP_ENVS, grounded_grid,
+                                   grounded_settings)
 from hevbook.experiments.runner import _team_complete, execute_marl
 
 
@@ -20,8 +22,11 @@ from hevbook.experiments.runner import _team_complete, execute_marl
 def test_grids_list_every_cell_once_push_block_first_seed_by_seed(profile):
     loop = experiments.grid("loop", profile)
     assert {r.team.id for r in loop} <= {r.id for r in experiments.grid("marl", profile)}
-    # one model per env of the loop
-    assert len({r.perception.id for r in loop}) == len(LOOP_ENVS[profile])
+    # one model per env of the loop and variant (the paper's, the grounded one)
+    assert len({r.perception.id for r in loop}) == 2 * len(LOOP_ENVS[profile])
+    assert [r.id for r in loop if r.variant == "grounded"] == [
+        r.id.replace("/seed", "/grounded/seed") for r in loop if r.variant == "paper"]
+    assert len({r.id for r in loop}) == len(loop)
     assert all("shaping" not in r.perception.dataset.options for r in loop)
     grounded = grounded_grid(profile)
     assert experiments.grid("perception", profile)[-len(grounded):] == grounded
@@ -65,10 +70,23 @@ def test_the_grids_hold_the_settings_the_tables_need():
     paper = experiments.grid("marl", "paper")
     assert all(r.preset is None for r in paper) and min(r.steps for r in paper) >= 15_000_000
     # the estimate from measured run times: the first grids over the 20 CPU-hours planned, by
-    # at most a quarter; the grounded grid counted apart (its steps are not settled yet)
+    # at most a quarter; the grounded grid and the grounded loop counted apart (issue 20's)
     cost = experiments.grid_cost("book")
-    assert cost["total_cpu_hours"] - cost["cpu_hours"]["grounded"] <= \
-        1.25 * experiments.BOOK_BUDGET_CPU_HOURS
+    assert cost["total_cpu_hours"] - cost["cpu_hours"]["grounded"] \
+        - cost["cpu_hours"]["loop_grounded"] <= 1.25 * experiments.BOOK_BUDGET_CPU_HOURS
+    loop = experiments.grid("loop", "book")
+    grounded_loop = [r for r in loop if r.variant == "grounded"]
+    assert (cost["runs"]["loop"], cost["runs"]["loop_grounded"]) == (20, 10)
+    models = {r.perception.id: r.perception for r in grounded_loop}
+    assert len(models) == 2  # Push Block, Dungeon Escape: trained once each
+    limits = {"push_block": 50, "dungeon_escape": 600}  # tiny's limit, the env's own
+    samples = sum(d.episodes * d.decisions for m in models.values() for d in (m.dataset, m.report))
+    assert samples == 2 * (2000 + 400) * 10
+    measured = importlib.import_module("hevbook.experiments.grid")._COST
+    assert cost["cpu_hours"]["loop_grounded"] == pytest.approx((
+        sum(map(experiments.training_cost, models.values()))
+        + sum(r.episodes * limits[r.env] for r in grounded_loop) * measured["loop_decision_s"]
+        + samples * measured["visibility_record_factor"] * measured["record_sample_s"]) / 3600)
     assert cost["runs"]["grounded"] == len(grounded_grid("book"))
     assert cost["cpu_hours"]["grounded"] == pytest.approx(
         sum(map(experiments.training_cost, grounded_grid("book"))) / 3600)
@@ -485,6 +503,96 @@ def test_a_closed_loop_run_trains_again_what_the_work_directory_lost(tmp_path):
     assert out["team"]["summary"] == team["summary"]
     # nothing to train again while the work directory holds both
     assert not execute_marl(run.team, str(work), str(results), need_team=True).get("retrained")
+
+
+def test_the_grounded_loop_acts_on_a_model_of_short_episodes_of_the_teams_own_preset():
+    loop = experiments.grid("loop", "book")
+    paper = {r.id: r for r in loop if r.variant == "paper"}
+    grounded = [r for r in loop if r.variant == "grounded"]
+    # seed by seed, the paper variant's run first (its ids as before)
+    assert [r.id for r in loop[:3]] == ["loop/push_block/seed0", "loop/push_block/grounded/seed0",
+                                        "loop/push_block/seed1"]
+    assert [r.id for r in grounded] == [f"loop/{env}/grounded/seed{k}"
+                                        for env in ("push_block", "dungeon_escape")
+                                        for k in range(5)]
+    first, twin = grounded[0], paper["loop/push_block/seed0"]
+    assert first.team == twin.team and first.episodes == twin.episodes  # the same teams
+    model, spec, report = first.perception, first.perception.dataset, first.perception.report
+    assert (model.grounding, model.geometry, model.target, model.seed, model.steps,
+            model.backbone) == ("estimated", GROUNDED_GEOMETRY, "world", 0, 6000, "cnn")
+    assert model.settings == grounded_settings("book", "push_block") and model.heldout is None
+    assert model.id == "perception/push_block-tiny-short/world/grounded/seed0"
+    assert (spec.name, spec.episodes, spec.episode_steps, spec.visibility, spec.occlusion,
+            spec.image_size) == ("push_block-tiny-short", 2000, 10, True, True,
+                                 twin.perception.dataset.image_size)
+    # the team's own preset (2 agents, rotated arena, its decision limit), shaping left out
+    assert spec.options == twin.perception.dataset.options and spec.options["n_agents"] == 2
+    assert spec.max_steps == 50 and "rotate_arena" not in spec.options
+    assert (report.name, report.episodes, report.options, report.episode_steps) == (
+        "push_block-tiny-short-report", 400, spec.options, 10)
+    dungeon = next(r for r in grounded if r.env == "dungeon_escape").perception
+    assert "shaping" not in dungeon.dataset.options and dungeon.dataset.max_steps is None
+    assert "flip_east_west" not in dict(dungeon.settings)
+    # seeds apart from every other dataset's, in every profile
+    for profile in ("ci", "book", "paper"):
+        runs = experiments.grid("loop", profile)
+        new = [d for r in runs if r.variant == "grounded" and r.seed == 0
+               for d in (r.perception.dataset, r.perception.report)]
+        others = list(experiments.datasets(profile).values()) + [
+            r.perception.dataset for r in runs if r.variant == "paper" and r.seed == 0]
+        for d in new:
+            for o in others + [x for x in new if x is not d]:
+                assert d.seed + d.episodes <= o.seed or o.seed + o.episodes <= d.seed, (
+                    profile, d.name, o.name)
+    # the old runs: the same keys, their stored results (where the checkout has them) match
+    assert set(twin.to_dict()) == {"profile", "team", "perception", "episodes", "kind", "id"}
+    assert "grounding" not in twin.to_dict()["perception"]
+    assert first.to_dict()["perception"]["grounding"] == "estimated"
+    stored = os.path.join(os.path.dirname(__file__), "..", "results", "experiments", "book")
+    for run in paper.values():
+        if os.path.isfile(experiments.runner.result_path(stored, run)):
+            assert experiments.read_result(stored, run) is not None, run.id
+    # a loop run's model sees images only: no true-pose ceiling, no other frame's maps
+    with pytest.raises(ValueError, match="grounding='true'.*allowed: 'none', 'estimated'"):
+        experiments.LoopRun("book", first.team, dataclasses.replace(model, grounding="true"))
+    with pytest.raises(ValueError, match="acts on a world-centric map.*predicts 'ego'"):
+        experiments.LoopRun("book", first.team, dataclasses.replace(model, target="ego"))
+
+
+def test_a_grounded_closed_loop_run_plays_the_same_team_and_reports_what_its_maps_scored(
+        tmp_path):
+    work, results = str(tmp_path / "work"), str(tmp_path / "results")
+    run = experiments.find_run("loop", "ci", "loop/push_block/grounded/seed0")
+    out = experiments.execute("loop", "ci", run.id, work, results)
+    assert set(out["variants"]) == {"ground_truth", "predicted", "blind"}
+    for variant in out["variants"].values():
+        assert len(variant["episodes"]["length"]) == run.episodes
+    assert 0.0 <= out["variants"]["predicted"]["map_iou"]["iou@0.4"] <= 1.0
+    model = out["model"]
+    assert (model["id"], model["grounding"]) == (
+        "perception/push_block-tiny-short/world/grounded/seed0", "estimated")
+    report = model["report"]  # score_predictor on the preset's report set, and the pose errors
+    assert report["dataset"] == "push_block-tiny-short-report"
+    assert report["cells"] == ["all", "visible"] and report["reported_samples"] > 0
+    for who in ("model", "prior", "empty"):
+        assert 0.0 <= report[who]["visible"]["iou@0.4"] <= 1.0
+    assert {"metres", "degrees", "within_cell"} <= set(report["pose"])
+    stored = json.loads(open(os.path.join(results, "loop-models",
+                                          run.perception.id + ".json")).read())
+    assert stored["report"] == report and stored["run"]["grounding"] == "estimated"
+    assert experiments.execute("loop", "ci", run.id, work, results) == out  # stored, not rerun
+    # the paper variant's run of the same team: the team is not trained again, and the two
+    # are rows of their own in the loop table
+    paper = experiments.execute("loop", "ci", "loop/push_block/seed0", work, results)
+    assert not paper["team"]["retrained"] and paper["team"]["summary"] == out["team"]["summary"]
+    assert "report" not in paper["model"]
+    rows = tables.loop_table(tables.load_results(results, "loop"))["rows"]
+    assert set(rows) == {"push_block", "push_block-grounded"}
+    assert (rows["push_block"]["grounding"], rows["push_block-grounded"]["grounding"]) == (
+        "none", "estimated")
+    assert rows["push_block-grounded"]["model"]["report"] == report
+    assert "push_block-grounded (tiny)" in tables.loop_markdown(tables.loop_table(
+        tables.load_results(results, "loop")))
 
 
 def test_a_team_is_complete_only_with_its_checkpoint_and_all_its_steps_logged(tmp_path):

@@ -588,6 +588,12 @@ def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1
     with HEV-CVT's predicted map and with the predicted channels left empty
     (:func:`hevbook.perception.closed_loop.evaluate_closed_loop`).
 
+    The model sees camera images only, a grounded one too (it estimates its poses). A run
+    whose model has a report dataset (the grounded loop) also records, under ``model``, its
+    ``grounding`` and its ``report``: the scores of :func:`report_scores` on a report set of
+    the team's preset and the pose head's errors there, so the team on predicted maps can be
+    read beside what those maps scored.
+
     Args:
         run: the :class:`~hevbook.experiments.grid.LoopRun`.
         work_dir: the work directory (the team's and the model's runs live there).
@@ -641,7 +647,11 @@ def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1
                                 **({"map_iou": r["map_iou"]} if "map_iou" in r else {})}
                             for v, r in played.items()},
                   model={"id": run.perception.id, "validation": model_result["validation"],
-                         "retrained": "model" in retrained},
+                         "retrained": "model" in retrained,
+                         # a grounded model's report scores and pose errors (report_scores)
+                         **({"grounding": run.perception.grounding,
+                             "report": model_result["report"]}
+                            if "report" in model_result else {})},
                   team={"id": run.team.id, "summary": team_result["summary"],
                         "retrained": "team" in retrained},
                   eval_seconds=eval_seconds, retrain_seconds=sum(retrained.values()))

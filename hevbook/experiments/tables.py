@@ -528,16 +528,22 @@ def loop_table(results: list[dict]) -> dict:
         results: loop results (:func:`load_results`).
 
     Returns:
-        ``{"rows": {cell: {"env", "preset", "limit", "variants": {variant: {"success",
-        "length"}}, "length_cost", "blind_cost", "predicted_vs_blind", "map_iou", "reading",
-        "model"}}, "runs": n}``.
+        ``{"rows": {cell: {"env", "preset", "limit", "grounding", "variants": {variant:
+        {"success", "length"}}, "length_cost", "blind_cost", "predicted_vs_blind", "map_iou",
+        "reading", "model"}}, "runs": n}``; the teams on a grounded model's maps form a row
+        of their own, ``ENV-grounded`` (``grounding`` ``"estimated"``, ``"none"`` for the
+        paper's variant), whose ``model`` also holds the model's report scores and pose errors.
     """
     rows: dict[str, dict] = {}
     for r in results:
         team = r["run"]["team"]
-        cell = team["env"] + ("-fixed" if team["arena"] == "fixed" else "")
+        # the teams on a grounded model's maps are a row of their own (ENV-grounded)
+        grounding = r["run"].get("perception", {}).get("grounding", "none")
+        cell = (team["env"] + ("-fixed" if team["arena"] == "fixed" else "")
+                + ("-grounded" if grounding == "estimated" else ""))
         rows.setdefault(cell, {"env": team["env"], "preset": team["preset"],
-                               "limit": r["limit"], "_runs": []})["_runs"].append(r)
+                               "limit": r["limit"], "grounding": grounding,
+                               "_runs": []})["_runs"].append(r)
     for row in rows.values():
         runs = row.pop("_runs")
         variants = sorted({v for r in runs for v in r["variants"]},
