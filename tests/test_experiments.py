@@ -561,6 +561,8 @@ def test_the_grounded_loop_acts_on_a_model_of_short_episodes_of_the_teams_own_pr
 
 def test_a_grounded_closed_loop_run_plays_the_same_team_and_reports_what_its_maps_scored(
         tmp_path):
+    from hevbook.experiments import cluster
+
     work, results = str(tmp_path / "work"), str(tmp_path / "results")
     run = experiments.find_run("loop", "ci", "loop/push_block/grounded/seed0")
     out = experiments.execute("loop", "ci", run.id, work, results)
@@ -580,6 +582,8 @@ def test_a_grounded_closed_loop_run_plays_the_same_team_and_reports_what_its_map
     stored = json.loads(open(os.path.join(results, "loop-models",
                                           run.perception.id + ".json")).read())
     assert stored["report"] == report and stored["run"]["grounding"] == "estimated"
+    for name in cluster.result_files(run):  # what a Ray task sends back: all written
+        assert os.path.isfile(os.path.join(results, name)), name
     assert experiments.execute("loop", "ci", run.id, work, results) == out  # stored, not rerun
     # the paper variant's run of the same team: the team is not trained again, and the two
     # are rows of their own in the loop table
