@@ -32,7 +32,7 @@ from hevbook.experiments.runner import dataset_dir, run_log_path  # noqa: E402
 HEAD, WORKER = "127.0.0.2", "127.0.0.3"
 RAY = os.path.join(os.path.dirname(sys.executable), "ray")
 #: the two ci runs: Push Block's and Dungeon Escape's closed loops (each trains a team and a model)
-ONLY = "loop/[pd]u*/seed0"
+ONLY = "loop/[pd]u*[ke]/seed0"
 KILLED = "loop/push_block/seed0"
 
 
