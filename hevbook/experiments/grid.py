@@ -318,7 +318,7 @@ _SCALE = {
                  loop_dataset_episodes={"push_block": 1500, "dungeon_escape": 250,
                                         "planar_construction": 250},
                  short_episodes=2000, short_decisions=10, report_episodes=400,
-                 grounded_steps=6000),
+                 grounded_steps=4000),
     "paper": dict(image=(480, 224), episodes=2000, decisions=80, steps=100_000,
                   backbone="efficientnet-b4", perception_seeds=(0, 1, 2),
                   marl_seeds=(0, 1, 2, 3, 4), eval_episodes=100, loop_episodes=100,
@@ -395,8 +395,9 @@ REPORT_SPLIT_SEED = 0
 #: the share of a report dataset's episodes in its calibration half.
 REPORT_CALIBRATION_FRACTION = 0.5
 
-#: the geometric forms of the grounded runs' attention (``HEVCVTConfig.geometry``).
-GROUNDED_GEOMETRY = ("bearing", "range")
+#: the geometric forms of the grounded runs (``HEVCVTConfig.geometry``): the bearing and range
+#: biases in the attention and the floor projection into the head.
+GROUNDED_GEOMETRY = ("bearing", "range", "ipm")
 #: per profile: the training settings of the grounded grid (all its runs, the paper variant
 #: and the true-pose ceiling beside the grounded model included, so they differ only in
 #: grounding): shuffled across the whole dataset, each sample mirrored east-west with
@@ -729,10 +730,12 @@ def find_run(kind: str, profile: str, run_id: str):
 #: 120 x 56, short episodes of 10 decisions): the fastest of four alternating 15-step runs of
 #: each model (batch 8, one thread, shuffled, east-west flip 0.5) took 0.575 s a step for the
 #: paper variant, 0.564 grounded and 0.544 with the true pose; 60 samples recorded took
-#: 0.036 s each with visibility and occlusion, 0.016 without.
+#: 0.036 s each with visibility and occlusion, 0.016 without. The floor projection adds about
+#: 30 % to a grounded step (three forward and backward passes of batch 8 beside each other,
+#: 0.86 s without it and 1.18 s with it, on a busy machine).
 _COST = {"perception_step_s": {"push_block": 0.315, "dungeon_escape": 0.315,
                                "planar_construction": 0.449},
-         "grounded_step_factor": 1.0,
+         "grounded_step_factor": 1.3,
          "record_sample_s": 0.01, "visibility_record_factor": 2.2, "loop_decision_s": 0.02,
          "marl_kilostep_s": {"push_block": 0.63, "dungeon_escape": 1.00,
                              "planar_construction": 1.10}}
