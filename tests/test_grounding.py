@@ -13,8 +13,8 @@ from hevbook.data.augment import flip_east_west
 from hevbook.perception import (HEVCVT, HEVCVTConfig, PerceptionTrainConfig, collate,
                                 load_model, model_probabilities, ray_directions,
                                 train_perception)
-from hevbook.perception.grounding import (agent_splat, attention_geometry, pose_errors,
-                                          pose_loss, to_map_frame)
+from hevbook.perception.grounding import (agent_splat, attention_geometry, floor_sampling_grid,
+                                          pose_errors, pose_loss, to_map_frame)
 from hevbook.perception.model import SmallCNN
 from hevbook.perception.train import dataset_geometry
 
@@ -38,6 +38,7 @@ def grounded_dataset(tmp_path_factory):
 def _model(dataset, grounding: str, **kwargs) -> HEVCVT:
     torch.manual_seed(0)
     geometry = dataset_geometry(dataset.manifest, dataset.target)
+    kwargs.setdefault("geometry", ("bearing", "range", "ipm"))  # what the grid trains
     return HEVCVT(HEVCVTConfig(**TINY, **geometry, grounding=grounding, **kwargs)).eval()
 
 
@@ -333,3 +334,36 @@ def test_training_a_pose_estimating_model_reports_its_pose_error(grounded_datase
     model = load_model(str(tmp_path / "run"))
     assert model.pose_head is not None
     assert dataclasses.asdict(model.config)["grounding"] == "estimated"
+
+
+def test_floor_projection_agrees_with_the_renderers_cameras():
+    """Every map cell's floor point, projected by floor_sampling_grid, lands on the pixel the
+    renderer's own camera model (CameraRig.world_to_camera, PinholeCamera.project) gives."""
+    import numpy as np
+
+    from hevbook.render.camera import CameraRig, PinholeCamera
+
+    rig = CameraRig(PinholeCamera(120, 56, 66.0), (30.0, -30.0), 1.35)
+    pose = (1.3, -2.1, 0.7)  # world map frame = world frame (centred at 0, 0)
+    K = torch.tensor(rig.camera.K, dtype=torch.float32).expand(1, 2, 3, 3)
+    R = torch.tensor(rig.rotations(), dtype=torch.float32).unsqueeze(0)
+    poses = torch.tensor([pose, pose], dtype=torch.float32).unsqueeze(0)
+    grid, seen = floor_sampling_grid((64, 64), 0.4, poses, K, R, 1.35, (56, 120), (1, 0.0),
+                                     (56, 120))
+    u = ((grid[..., 0] + 1) / 2 * 120 - 0.5).view(2, 64, 64).numpy()
+    v = ((grid[..., 1] + 1) / 2 * 56 - 0.5).view(2, 64, 64).numpy()
+    x = (np.arange(64) + 0.5 - 32) * 0.4
+    y = (32 - np.arange(64) - 0.5) * 0.4
+    points = np.stack([*np.meshgrid(x, y), np.zeros((64, 64))], axis=-1)  # (rows, cols, 3)
+    R_wc, t_wc = rig.world_to_camera(pose)
+    checked = 0
+    for k in range(2):
+        uv = rig.camera.project(points @ R_wc[k].T + t_wc[k])
+        inside = (np.isfinite(uv).all(-1) & (uv[..., 0] >= 0) & (uv[..., 0] <= 119)
+                  & (uv[..., 1] >= 0) & (uv[..., 1] <= 55))
+        assert inside.sum() > 50
+        assert seen[0, k].numpy()[inside].all()
+        np.testing.assert_allclose(u[k][inside], uv[..., 0][inside], atol=1e-2)
+        np.testing.assert_allclose(v[k][inside], uv[..., 1][inside], atol=1e-2)
+        checked += int(inside.sum())
+    assert checked > 100

@@ -392,8 +392,9 @@ SHORT_HELDOUT = {"planar_construction-short": "planar_construction-heldout-colou
 #: (:func:`~hevbook.data.dataset.split_by_episode`, half the episodes each): one split for
 #: every run, model and baseline alike.
 REPORT_SPLIT_SEED = 0
-#: the share of a report dataset's episodes in its calibration half.
-REPORT_CALIBRATION_FRACTION = 0.5
+#: the share of a report dataset's episodes in its reported half (the held-out side of
+#: :func:`~hevbook.data.dataset.split_by_episode`; the calibration half is the rest).
+REPORTED_FRACTION = 0.5
 
 #: the geometric forms of the grounded runs (``HEVCVTConfig.geometry``): the bearing and range
 #: biases in the attention and the floor projection into the head.

@@ -398,10 +398,10 @@ def report_scores(model, prior, path: str, target: str, name: str) -> dict:
     from ..perception import empty_probabilities
     from ..perception.calibration import score_predictor
     from ..perception.train import evaluate
-    from .grid import REPORT_CALIBRATION_FRACTION, REPORT_SPLIT_SEED
+    from .grid import REPORT_SPLIT_SEED, REPORTED_FRACTION
 
     rs = open_dataset(path, target=target, include_poses=model.config.grounding != "none")
-    calibration, reported = split_by_episode(rs, REPORT_CALIBRATION_FRACTION,
+    calibration, reported = split_by_episode(rs, REPORTED_FRACTION,
                                              seed=REPORT_SPLIT_SEED)
     cells = ("all", "visible") if rs.has_visibility else ("all",)
     block = {"dataset": name, "cells": list(cells),

@@ -36,7 +36,7 @@ import torch
 
 from .metrics import THRESHOLDS, IoUMeter, check_cell_mask, iou_from_counts
 from .model import HEVCVT
-from .train import collate, model_probabilities
+from .train import check_map_frame, collate, model_probabilities
 
 #: thresholds :func:`calibrate_thresholds` chooses among: 0.02 to 0.98 in steps of 0.02, and 0.4.
 CANDIDATE_THRESHOLDS = tuple(sorted(set(np.round(np.arange(0.02, 0.985, 0.02), 2).tolist())
@@ -105,7 +105,8 @@ def predicted_batches(predictor, dataset, indices, batch_size: int = 16,
         dataset has no visibility masks.
 
     Raises:
-        ValueError: for no samples, a bad batch size or a predictor that is neither.
+        ValueError: for no samples, a bad batch size, a predictor that is neither, or a
+            grounded model on another frame's maps.
     """
     from tqdm import tqdm
 
@@ -115,6 +116,7 @@ def predicted_batches(predictor, dataset, indices, batch_size: int = 16,
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     predict, model = _as_predictor(predictor)
+    check_map_frame(model, dataset)
     was_training = model.training if model is not None else False
     if model is not None:
         model.eval()

@@ -8,8 +8,9 @@ row (symmetric, round to nearest: ``w = q * scale``, ``|q| <= 127``) and the res
 :func:`~hevbook.perception.train.load_model` does so whenever it meets a compact file. It is
 still a plain ``state_dict`` of tensors, loaded with ``torch.load(..., weights_only=True)``.
 
-The rounding error of a row is at most half its scale, ``max|w| / 254``; what it does to a
-model's IoU is measured when a checkpoint is shipped (:func:`ship_model` reports it).
+The rounding error of a row is at most half its scale, ``max|w| / 254``; :func:`ship_model`
+reports the largest weight change, and what it does to a model's IoU is measured by scoring the
+shipped copy beside the trained one (``book/checkpoints/perception/README.md``).
 """
 
 from __future__ import annotations

@@ -283,6 +283,24 @@ def model_probabilities(model: HEVCVT):
     return predict
 
 
+def check_map_frame(model: HEVCVT | None, dataset) -> None:
+    """Refuse to score a grounded model on another frame's maps (its geometry is that of its
+    own frame, so the scores would mean nothing).
+
+    Args:
+        model: the model behind a predictor, or ``None`` for a baseline.
+        dataset: a :class:`~hevbook.data.dataset.PerceptionDataset`.
+
+    Raises:
+        ValueError: for a grounded model whose ``map_frame`` is not the dataset's target.
+    """
+    if (model is not None and model.config.grounding != "none"
+            and model.config.map_frame != dataset.target):
+        raise ValueError(f"this grounded model predicts {model.config.map_frame!r} maps, the "
+                         f"dataset's target is {dataset.target!r}; open it with "
+                         f"target={model.config.map_frame!r}")
+
+
 def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRESHOLDS,
              progress: bool = False, visible_cells: bool = False,
              class_thresholds: dict | None = None) -> dict:
@@ -324,11 +342,7 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
     if visible_cells:
         dataset.require_visibility("visible_cells=True")
     model = predictor if isinstance(predictor, HEVCVT) else getattr(predictor, "model", None)
-    if (model is not None and model.config.grounding != "none"
-            and model.config.map_frame != dataset.target):
-        raise ValueError(f"this grounded model predicts {model.config.map_frame!r} maps, the "
-                         f"dataset's target is {dataset.target!r}; open it with "
-                         f"target={model.config.map_frame!r}")
+    check_map_frame(model, dataset)
     if isinstance(predictor, HEVCVT):
         predictor = model_probabilities(predictor)
     was_training = model.training if model is not None else False
@@ -668,6 +682,6 @@ def count_parameters(config: HEVCVTConfig) -> int:
 
 
 __all__ = ["LOSS_CELLS", "RESUMABLE_CHANGES", "SAMPLERS", "PerceptionTrainConfig", "build_model",
-           "collate", "count_parameters", "evaluate", "load_model", "model_probabilities",
+           "check_map_frame", "collate", "count_parameters", "evaluate", "load_model", "model_probabilities",
            "train_perception"]
 
