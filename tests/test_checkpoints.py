@@ -52,7 +52,7 @@ def test_grounded_model_ships_under_2_mib_and_predicts_as_trained(tmp_path):
         (run / name).write_text("{}")
     summary = ship_model(str(run), str(tmp_path / "shipped"))
     assert summary["bytes"] == os.path.getsize(tmp_path / "shipped" / "model.pt") < 2 * 2 ** 20
-    assert 0 < summary["max_abs_error"] < 0.05
+    assert 0 < summary["max_relative_error"] < 0.01  # half an int8 step: 1 / 254
     shipped = load_model(str(tmp_path / "shipped"))
     images, K, R = _inputs()
     with torch.no_grad():

@@ -9,8 +9,9 @@ row (symmetric, round to nearest: ``w = q * scale``, ``|q| <= 127``) and the res
 still a plain ``state_dict`` of tensors, loaded with ``torch.load(..., weights_only=True)``.
 
 The rounding error of a row is at most half its scale, ``max|w| / 254``; :func:`ship_model`
-reports the largest weight change, and what it does to a model's IoU is measured by scoring the
-shipped copy beside the trained one (``book/checkpoints/perception/README.md``).
+reports the largest weight change relative to its tensor's range, and what it does to a model's
+IoU is measured by scoring the shipped copy beside the trained one
+(``book/checkpoints/perception/README.md``).
 """
 
 from __future__ import annotations
@@ -87,7 +88,8 @@ def ship_model(run_dir: str, out_dir: str, files=("config.json", "metrics.json",
         files: the files copied as they are.
 
     Returns:
-        ``{"bytes": size of the shipped model.pt, "max_abs_error": the largest weight change}``.
+        ``{"bytes": size of the shipped model.pt, "max_relative_error": the largest change of
+        a weight over the largest magnitude in its tensor}``.
 
     Raises:
         FileNotFoundError: without ``model.pt`` or one of ``files`` in ``run_dir``.
@@ -103,9 +105,9 @@ def ship_model(run_dir: str, out_dir: str, files=("config.json", "metrics.json",
     path = os.path.join(out_dir, "model.pt")
     write_atomic(path, lambda f: torch.save(compact, f))
     back = expand_state_dict(compact)
-    error = max((float((back[k] - v.float()).abs().max()) for k, v in state.items()
-                 if v.is_floating_point() and v.numel()), default=0.0)
-    summary = {"bytes": os.path.getsize(path), "max_abs_error": error}
+    error = max((float((back[k] - v.float()).abs().max() / v.float().abs().max().clamp(min=1e-12))
+                 for k, v in state.items() if v.is_floating_point() and v.numel()), default=0.0)
+    summary = {"bytes": os.path.getsize(path), "max_relative_error": error}
     text = json.dumps(summary, indent=2) + "\n"
     write_atomic(os.path.join(out_dir, "shipped.json"), lambda f: f.write(text.encode()))
     return summary

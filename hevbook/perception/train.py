@@ -682,6 +682,6 @@ def count_parameters(config: HEVCVTConfig) -> int:
 
 
 __all__ = ["LOSS_CELLS", "RESUMABLE_CHANGES", "SAMPLERS", "PerceptionTrainConfig", "build_model",
-           "check_map_frame", "collate", "count_parameters", "evaluate", "load_model", "model_probabilities",
-           "train_perception"]
+           "check_map_frame", "collate", "count_parameters", "dataset_geometry", "evaluate",
+           "load_model", "model_probabilities", "train_perception"]
 
