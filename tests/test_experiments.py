@@ -291,7 +291,7 @@ def test_the_grounded_grid_answers_its_question_first_and_leaves_the_old_ids_alo
         "perception/push_block-fixed-short/world/grounded/seed1"]
     first = grounded[0]
     assert (first.grounding, first.geometry, first.steps, first.batch_size) == (
-        "estimated", ("bearing", "range"), 6000, 8)
+        "estimated", ("bearing", "range", "ipm"), 4000, 8)
     assert dict(first.settings) == {"sampler": "shuffle", "flip_east_west": 0.5}
     assert [r.grounding for r in grounded[2:4]] == ["none", "true"]
     assert all(r.settings == first.settings for r in grounded[:5])  # they differ in grounding
@@ -519,7 +519,7 @@ def test_the_grounded_loop_acts_on_a_model_of_short_episodes_of_the_teams_own_pr
     assert first.team == twin.team and first.episodes == twin.episodes  # the same teams
     model, spec, report = first.perception, first.perception.dataset, first.perception.report
     assert (model.grounding, model.geometry, model.target, model.seed, model.steps,
-            model.backbone) == ("estimated", GROUNDED_GEOMETRY, "world", 0, 6000, "cnn")
+            model.backbone) == ("estimated", GROUNDED_GEOMETRY, "world", 0, 4000, "cnn")
     assert model.settings == grounded_settings("book", "push_block") and model.heldout is None
     assert model.id == "perception/push_block-tiny-short/world/grounded/seed0"
     assert (spec.name, spec.episodes, spec.episode_steps, spec.visibility, spec.occlusion,

@@ -47,7 +47,14 @@ _HORIZON_DZ = 0.02
 
 
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    """Angles wrapped into ``(-pi, pi]``."""
+    """Angles wrapped into ``(-pi, pi]``.
+
+    Args:
+        a: angles in radians, any shape.
+
+    Returns:
+        The same angles in ``(-pi, pi]``.
+    """
     return torch.atan2(torch.sin(a), torch.cos(a))
 
 
@@ -98,7 +105,15 @@ def reference_agents(camera_valid: torch.Tensor, cameras_per_agent: int) -> torc
 
 
 def agent_alive(camera_valid: torch.Tensor, cameras_per_agent: int) -> torch.Tensor:
-    """Which agents have a live camera: bool ``(B, A)`` from ``camera_valid`` ``(B, N)``."""
+    """Which agents have a live camera.
+
+    Args:
+        camera_valid: bool ``(B, N)``.
+        cameras_per_agent: cameras of each agent (cameras are ordered by agent).
+
+    Returns:
+        bool ``(B, A)``.
+    """
     B, N = camera_valid.shape
     return camera_valid.view(B, N // cameras_per_agent, cameras_per_agent).any(dim=-1)
 
@@ -191,8 +206,17 @@ def pose_errors(estimated: torch.Tensor, true: torch.Tensor, alive: torch.Tensor
 
 def query_centres(query_hw: tuple[int, int], cells_per_query: int, cell_size: float
                   ) -> torch.Tensor:
-    """``(Q, 2)`` map-frame ``(right, up)`` metres of the centre of every query cell, in the
-    order the queries are flattened (row-major, the map's top row first)."""
+    """The map-frame centre of every query cell, in the order the queries are flattened
+    (row-major, the map's top row first).
+
+    Args:
+        query_hw: ``(rows, columns)`` of the query map.
+        cells_per_query: map cells along each side of a query cell (8).
+        cell_size: metres per map cell.
+
+    Returns:
+        ``(Q, 2)`` ``(right, up)`` in metres.
+    """
     qh, qw = query_hw
     span = cells_per_query * cell_size
     right = (torch.arange(qw, dtype=torch.float32) + 0.5) * span - qw * span / 2
@@ -202,7 +226,15 @@ def query_centres(query_hw: tuple[int, int], cells_per_query: int, cell_size: fl
 
 
 def camera_poses(map_poses: torch.Tensor, cameras_per_agent: int) -> torch.Tensor:
-    """Every camera's pose (its agent's; the rig sits at the agent's centre): ``(B, N, 3)``."""
+    """Every camera's pose: its agent's (the rig sits at the agent's centre).
+
+    Args:
+        map_poses: ``(B, A, 3)`` agent poses.
+        cameras_per_agent: cameras of each agent (cameras are ordered by agent).
+
+    Returns:
+        ``(B, A * cameras_per_agent, 3)``.
+    """
     return map_poses.repeat_interleave(cameras_per_agent, dim=1)
 
 
