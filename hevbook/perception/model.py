@@ -97,8 +97,9 @@ class HEVCVTConfig:
             up to ``(stride - 1) / 2`` pixels off; the first models were trained with it).
         grounding: where the pose that grounds the attention comes from (**design**,
             :ref:`design notes <design-hev-cvt-grounding>`): ``"none"`` (the paper's variant:
-            no pose anywhere), ``"estimated"`` (the model's own :class:`~hevbook.perception.
-            grounding.PoseHead`, trained on the recorded poses; nothing but images, ``K`` and
+            no pose anywhere), ``"estimated"`` (the model's own
+            :class:`~hevbook.perception.grounding.PoseHead`, trained on the recorded poses;
+            nothing but images, ``K`` and
             ``R`` at inference) or ``"true"`` (the recorded pose is given: the ceiling of a
             learned pose, for analysis).
         geometry: with grounding, the geometric forms fed into the attention, any of
@@ -331,7 +332,7 @@ class EfficientNetBackbone(nn.Module):
         Args:
             x: images ``(N, 3, H, W)`` in [0, 1].
             fine: also return the features the floor projection samples, last (here the
-                stride-8 ones again, :attr:`fine_tap`).
+                stride-8 ones again, ``fine_tap``).
 
         Returns:
             ``[features at stride 8, features at stride 16]`` (``+ [stride 8]``).
@@ -433,8 +434,9 @@ class CrossViewAttention(nn.Module):
             rays: ``(B, N, 3, h, w)`` ray directions, or ``None`` without the ray embedding.
             camera_valid: bool ``(B, N)``; invalid cameras get no attention.
             grounding: for a grounded model, this scale's geometry from the cameras' poses:
-                ``bearing`` and ``range`` ``(B, Q, N * h * w)`` (:func:`~hevbook.perception.
-                grounding.attention_geometry`), ``rays_map`` ``(B, N, 3, h * w)``, ``centres``
+                ``bearing`` and ``range`` ``(B, Q, N * h * w)``
+                (:func:`~hevbook.perception.grounding.attention_geometry`), ``rays_map``
+                ``(B, N, 3, h * w)``, ``centres``
                 ``(B, N, 2)`` and ``queries_xy`` ``(Q, 2)`` (positions over the map's half
                 extent).
 
