@@ -56,10 +56,12 @@ def _random_poses(items: list[dict], seed: int) -> list[dict]:
 # -- no pose reaches a model that estimates its own -------------------------------------------
 
 @pytest.mark.parametrize("grounding", ["none", "estimated", "true"])
-def test_only_the_true_pose_ceiling_sees_the_recorded_poses(grounded_dataset, grounding):
+@pytest.mark.parametrize("geometry", [("bearing", "range", "ipm"), ("cvt",)])
+def test_only_the_true_pose_ceiling_sees_the_recorded_poses(grounded_dataset, grounding,
+                                                            geometry):
     dataset = open_dataset(grounded_dataset, include_poses=True)
     items = [dataset[i] for i in range(4)]
-    predict = model_probabilities(_model(dataset, grounding))
+    predict = model_probabilities(_model(dataset, grounding, geometry=geometry))
     with torch.no_grad():
         recorded = predict(collate(items))
         scrambled = predict(collate(_random_poses(items, seed=1)))
