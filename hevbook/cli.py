@@ -102,7 +102,8 @@ def _cmd_collect(args) -> int:
                               frame=args.frame, progress=not args.no_progress,
                               episode_steps=args.episode_steps, visibility=args.visibility,
                               visibility_range=args.visibility_range,
-                              visibility_occlusion=args.occlusion)
+                              visibility_occlusion=args.occlusion,
+                              image_size=_parse_image_size(args.image_size))
     state = "complete" if manifest["complete"] else "incomplete"
     print(f"collect {args.env}: {manifest['samples']} samples, {manifest['episodes_recorded']} "
           f"episodes, {len(manifest['shards'])} shards ({state}) in {args.out}")
@@ -170,6 +171,18 @@ def _bench_perception(args) -> int:
           f"{cpu['inference_samples_per_s_batch1']:.0f} samples/s (batch 1), "
           f"{result['threads']} threads, load {load[0]:.2f} before: {flag} the targets{where}")
     return 0
+
+
+def _parse_image_size(text: str | None) -> tuple[int, int] | None:
+    """``WIDTHxHEIGHT`` (``"240x112"``) as ``(width, height)``; ``None`` stays ``None`` (the
+    rig's default)."""
+    if text is None:
+        return None
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.isdigit() for p in parts):
+        raise ValueError(f"--image-size expects WIDTHxHEIGHT in pixels, e.g. 240x112, "
+                         f"got {text!r}")
+    return int(parts[0]), int(parts[1])
 
 
 def _parse_settings(pairs) -> dict:
@@ -537,6 +550,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--occlusion", action="store_true",
                    help="with --visibility, a cell also needs a clear line of sight past the "
                    "walls and objects")
+    p.add_argument("--image-size", default=None, metavar="WxH",
+                   help="each camera's image in pixels, e.g. 240x112 (default: the active "
+                   "profile's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_collect)
     p = sub.add_parser("train-perception", help="train HEV-CVT on a recorded perception dataset",

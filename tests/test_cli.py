@@ -98,6 +98,14 @@ def test_collect_and_train_perception_take_the_grounding_flags(tmp_path, capsys,
     assert "6 samples, 2 episodes" in capsys.readouterr().out
     manifest = json.loads((tmp_path / "d" / "manifest.json").read_text())
     assert manifest["samples"] == 6
+    assert main(["collect", "--env", "push_block", "--episodes", "1", "--out",
+                 str(tmp_path / "big"), "--episode-steps", "1", "--image-size", "64x32",
+                 "--no-progress"]) == 0
+    big = json.loads((tmp_path / "big" / "manifest.json").read_text())
+    assert list(big["image_size"]) == [64, 32]
+    assert main(["collect", "--env", "push_block", "--episodes", "1", "--out",
+                 str(tmp_path / "bad"), "--image-size", "64by32", "--no-progress"]) == 2
+    assert "'64by32'" in capsys.readouterr().err
     out = tmp_path / "run"
     assert main(["train-perception", "--data", data, "--out", str(out), "--steps", "2",
                  "--batch-size", "2", "--width", "8", "--dim", "32", "--val-fraction", "0.5",
