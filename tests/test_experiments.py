@@ -22,9 +22,13 @@ from hevbook.experiments.runner import _team_complete, execute_marl
 def test_grids_list_every_cell_once_push_block_first_seed_by_seed(profile):
     loop = experiments.grid("loop", profile)
     assert {r.team.id for r in loop} <= {r.id for r in experiments.grid("marl", profile)}
-    # one model per env of the loop and variant (the paper's, the grounded one)
-    assert len({r.perception.id for r in loop}) == 2 * len(LOOP_ENVS[profile])
-    assert [r.id for r in loop if r.variant == "grounded"] == [
+    # one model per env of the loop and variant (the paper's, the grounded one), and one
+    # grounded model for the teams trained with the arena fixed
+    fixed = [r for r in loop if r.team.arena == "fixed"]
+    assert len({r.perception.id for r in loop}) == 2 * len(LOOP_ENVS[profile]) + len(
+        {r.env for r in fixed})
+    assert fixed and all(r.variant == "grounded" for r in fixed)
+    assert [r.id for r in loop if r.variant == "grounded" and r not in fixed] == [
         r.id.replace("/seed", "/grounded/seed") for r in loop if r.variant == "paper"]
     assert len({r.id for r in loop}) == len(loop)
     assert all("shaping" not in r.perception.dataset.options for r in loop)
@@ -76,12 +80,13 @@ def test_the_grids_hold_the_settings_the_tables_need():
         - cost["cpu_hours"]["loop_grounded"] <= 1.25 * experiments.BOOK_BUDGET_CPU_HOURS
     loop = experiments.grid("loop", "book")
     grounded_loop = [r for r in loop if r.variant == "grounded"]
-    assert (cost["runs"]["loop"], cost["runs"]["loop_grounded"]) == (20, 10)
+    assert (cost["runs"]["loop"], cost["runs"]["loop_grounded"]) == (25, 15)
     models = {r.perception.id: r.perception for r in grounded_loop}
-    assert len(models) == 2  # Push Block, Dungeon Escape: trained once each
+    # Push Block (arena rotated and fixed), Dungeon Escape: trained once each
+    assert len(models) == 3
     limits = {"push_block": 50, "dungeon_escape": 600}  # tiny's limit, the env's own
     samples = sum(d.episodes * d.decisions for m in models.values() for d in (m.dataset, m.report))
-    assert samples == 2 * (2000 + 400) * 10
+    assert samples == 3 * (2000 + 400) * 10
     measured = importlib.import_module("hevbook.experiments.grid")._COST
     assert cost["cpu_hours"]["loop_grounded"] == pytest.approx((
         sum(map(experiments.training_cost, models.values()))
@@ -508,7 +513,8 @@ def test_a_closed_loop_run_trains_again_what_the_work_directory_lost(tmp_path):
 def test_the_grounded_loop_acts_on_a_model_of_short_episodes_of_the_teams_own_preset():
     loop = experiments.grid("loop", "book")
     paper = {r.id: r for r in loop if r.variant == "paper"}
-    grounded = [r for r in loop if r.variant == "grounded"]
+    grounded = [r for r in loop if r.variant == "grounded" and r.team.arena != "fixed"]
+    fixed = [r for r in loop if r.team.arena == "fixed"]
     # seed by seed, the paper variant's run first (its ids as before)
     assert [r.id for r in loop[:3]] == ["loop/push_block/seed0", "loop/push_block/grounded/seed0",
                                         "loop/push_block/seed1"]
@@ -530,6 +536,14 @@ def test_the_grounded_loop_acts_on_a_model_of_short_episodes_of_the_teams_own_pr
     assert spec.max_steps == 50 and "rotate_arena" not in spec.options
     assert (report.name, report.episodes, report.options, report.episode_steps) == (
         "push_block-tiny-short-report", 400, spec.options, 10)
+    # the fixed-arena teams (Table 3's push_block-fixed row) on a model of fixed-arena scenes
+    assert [r.id for r in fixed] == [f"loop/push_block-fixed/grounded/seed{k}" for k in range(5)]
+    assert all(r.team.arena == "fixed" and r.team.frame == "world" for r in fixed)
+    fixed_model = fixed[0].perception
+    assert fixed_model.id == "perception/push_block-tiny-fixed-short/world/grounded/seed0"
+    assert fixed_model.dataset.options == {**spec.options, "rotate_arena": False}
+    assert fixed_model.report.options == fixed_model.dataset.options
+    assert (fixed_model.steps, fixed_model.geometry) == (model.steps, model.geometry)
     dungeon = next(r for r in grounded if r.env == "dungeon_escape").perception
     assert "shaping" not in dungeon.dataset.options and dungeon.dataset.max_steps is None
     assert "flip_east_west" not in dict(dungeon.settings)

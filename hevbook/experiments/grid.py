@@ -371,11 +371,14 @@ _DATASET_SEEDS = {"push_block-fixed": 10_000, "push_block-rotated": 20_000,
                   "dungeon_escape-rotated-short-report": 73_000,
                   "planar_construction-short-report": 74_000,
                   "planar_construction-heldout-colours-short": 75_000,
-                  "loop-short": 90_000, "loop-short-report": 96_000}
+                  "loop-short": 90_000, "loop-short-report": 96_000,
+                  "loop-fixed-short": 100_000, "loop-fixed-short-report": 106_000}
 #: the spacing of the grounded closed loop's datasets between envs (:func:`loop_grid`): env
 #: ``k`` of :data:`ENV_ORDER` records its training set from ``loop-short + 2,000 k`` (2,000
-#: episodes at most) and its report set from ``loop-short-report + 1,000 k`` (400).
-_LOOP_SHORT_SPACING = {"loop-short": 2_000, "loop-short-report": 1_000}
+#: episodes at most) and its report set from ``loop-short-report + 1,000 k`` (400); the same
+#: for the fixed arena's (``loop-fixed-short``).
+_LOOP_SHORT_SPACING = {"loop-short": 2_000, "loop-short-report": 1_000,
+                       "loop-fixed-short": 2_000, "loop-fixed-short-report": 1_000}
 
 #: the short-episode training sets of the grounded grid: name -> (env, options), in grid order.
 SHORT_DATASETS = {
@@ -602,14 +605,17 @@ _REWARD_OPTIONS = ("max_steps", "shaping")
 def loop_grid(profile: str) -> list[LoopRun]:
     """The closed-loop runs of a profile: every world-frame team of the MARL grid (rotated
     arena) of the envs in :data:`LOOP_ENVS`, each with the one model trained on its preset's
-    scenes, then again with the one grounded model of its env (``loop/ENV/grounded/seedK``).
+    scenes, then again with the one grounded model of its env (``loop/ENV/grounded/seedK``);
+    after them, the env's world-frame teams trained with the arena fixed (the paper's setting,
+    Table 3's ``ENV-fixed`` row) on the maps of a grounded model of fixed-arena scenes
+    (``loop/ENV-fixed/grounded/seedK``).
 
     The grounded model (:data:`GROUNDED_GEOMETRY`, :func:`grounded_settings`, world target,
     seed 0) is trained on many short episodes of the team's own preset (the grounded grid's
     episodes and decisions, visibility and occlusion on, the same image size) and scored on a
     report set of that preset, as the grounded grid's runs are; its datasets' seeds lie apart
     from every other dataset's (``loop-short`` and ``loop-short-report`` of the seeds, a
-    few thousand apart between envs).
+    few thousand apart between envs; ``loop-fixed-short`` and its report for the fixed arena).
 
     Args:
         profile: ``"ci"``, ``"book"`` or ``"paper"``.
@@ -635,25 +641,37 @@ def loop_grid(profile: str) -> list[LoopRun]:
                               tuple(s["image"]))
         model = PerceptionRun(profile, dataset, "world", 0, s["steps"], backbone=s["backbone"])
         grounded = _loop_grounded_model(profile, env, name, options)
+        fixed = []
         for team in marl_grid(profile):
-            if team.env == env and team.frame == "world" and team.arena != "fixed":
+            if team.env != env or team.frame != "world":
+                continue
+            if team.arena != "fixed":
                 runs += [LoopRun(profile, team, model, s["loop_episodes"]),
                          LoopRun(profile, team, grounded, s["loop_episodes"])]
+            else:  # the paper's setting: the arena fixed, a grounded model of its own scenes
+                fixed_model = _loop_grounded_model(profile, env, name,
+                                                   {**options, **team.env_options()},
+                                                   fixed=True)
+                fixed.append(LoopRun(profile, team, fixed_model, s["loop_episodes"]))
+        runs += fixed
     return runs
 
 
-def _loop_grounded_model(profile: str, env: str, name: str, options: dict) -> PerceptionRun:
+def _loop_grounded_model(profile: str, env: str, name: str, options: dict,
+                         fixed: bool = False) -> PerceptionRun:
     """The grounded model of an env's closed loop (:func:`loop_grid`): ``name`` names the
-    team's preset, ``options`` are its env options."""
+    team's preset, ``options`` are its env options; ``fixed`` for the teams trained with the
+    arena fixed (datasets ``NAME-fixed-short`` and its report, seeds of their own)."""
     s = _SCALE[profile]
     k = ENV_ORDER.index(env)
     scene = {key: v for key, v in options.items() if key not in _REWARD_OPTIONS}
     # the preset's own decision limit where it has one (episode_steps of each episode recorded)
     limit = int(options["max_steps"]) if "max_steps" in options else None
+    arena = "-fixed" if fixed else ""
 
     def spec(suffix, episodes):
-        seed_name = "loop" + suffix
-        return DatasetSpec(f"{name}{suffix}", env, dict(scene), episodes, limit,
+        seed_name = "loop" + arena + suffix
+        return DatasetSpec(f"{name}{arena}{suffix}", env, dict(scene), episodes, limit,
                            _DATASET_SEEDS[seed_name] + _LOOP_SHORT_SPACING[seed_name] * k,
                            tuple(s["image"]), episode_steps=s["short_decisions"],
                            visibility=True, occlusion=True)
