@@ -641,6 +641,10 @@ def loop_grid(profile: str) -> list[LoopRun]:
                               tuple(s["image"]))
         model = PerceptionRun(profile, dataset, "world", 0, s["steps"], backbone=s["backbone"])
         grounded = _loop_grounded_model(profile, env, name, options)
+        # the paper's setting: teams trained with the arena fixed, on a grounded model of
+        # fixed-arena scenes, after the rotated arena's runs
+        fixed_model = _loop_grounded_model(profile, env, name,
+                                           {**options, "rotate_arena": False}, fixed=True)
         fixed = []
         for team in marl_grid(profile):
             if team.env != env or team.frame != "world":
@@ -648,10 +652,7 @@ def loop_grid(profile: str) -> list[LoopRun]:
             if team.arena != "fixed":
                 runs += [LoopRun(profile, team, model, s["loop_episodes"]),
                          LoopRun(profile, team, grounded, s["loop_episodes"])]
-            else:  # the paper's setting: the arena fixed, a grounded model of its own scenes
-                fixed_model = _loop_grounded_model(profile, env, name,
-                                                   {**options, **team.env_options()},
-                                                   fixed=True)
+            else:
                 fixed.append(LoopRun(profile, team, fixed_model, s["loop_episodes"]))
         runs += fixed
     return runs
