@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import time
 from datetime import datetime, timezone
 
 import numpy as np
@@ -64,6 +65,67 @@ def run_machine_info() -> dict:
     else:
         info.update(torch=torch.__version__, torch_threads=torch.get_num_threads())
     return info
+
+
+def _cpu_times() -> tuple[int, int, int] | None:
+    """``(idle, total, cpus)`` jiffies of Linux's ``/proc/stat``, or ``None`` elsewhere."""
+    try:
+        with open("/proc/stat") as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return None
+    fields = [int(v) for v in lines[0].split()[1:9]]  # user nice system idle iowait irq softirq steal
+    cpus = sum(1 for line in lines if line.startswith("cpu") and line[3:4].isdigit())
+    return fields[3] + fields[4], sum(fields), cpus
+
+
+def idle_cpus(window_s: float = 0.5) -> float:
+    """How many CPUs sat idle over the next ``window_s`` seconds.
+
+    On Linux it reads ``/proc/stat`` twice; elsewhere it is the cores less the 1-minute load
+    average. The load average lags a finished process by minutes, so it is only the fallback:
+    on a machine just freed it still counts the cores busy.
+
+    Args:
+        window_s: the measuring window, in seconds (positive).
+
+    Returns:
+        Idle CPUs, between 0 and the machine's count.
+
+    Raises:
+        ValueError: for a window that is not positive.
+    """
+    if isinstance(window_s, bool) or not isinstance(window_s, (int, float)) or not window_s > 0:
+        raise ValueError(f"window_s must be a positive number of seconds, got {window_s!r}")
+    before = _cpu_times()
+    if before is None or before[2] == 0:
+        cores = os.cpu_count() or 1
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+        return float(min(cores, max(0.0, cores - load)))
+    time.sleep(window_s)
+    after = _cpu_times()
+    idle, total = after[0] - before[0], after[1] - before[1]
+    return after[2] * idle / total if total > 0 else float(after[2])
+
+
+def spare_threads(most: int = 2, window_s: float = 0.5) -> int:
+    """Torch threads worth using now: the idle CPUs (:func:`idle_cpus`), rounded, at least one
+    and at most ``most``. Threads that wait for each other at every operation beside a busy
+    process are slower than one thread (``hevbook bench perception``).
+
+    Args:
+        most: the most threads to give (a positive integer).
+        window_s: :func:`idle_cpus`'s window.
+
+    Returns:
+        A thread count for ``torch.set_num_threads``.
+
+    Raises:
+        ValueError: for ``most`` not a positive integer.
+    """
+    if isinstance(most, bool) or not isinstance(most, int) or most < 1:
+        raise ValueError(f"most must be a positive integer, got {most!r}")
+    return max(1, min(most, round(idle_cpus(window_s))))
 
 
 def write_json(result: dict, path: str) -> None:

@@ -2,6 +2,7 @@
 on, the date, the command and the commit."""
 
 import json
+import os
 
 import pytest
 
@@ -59,3 +60,17 @@ def test_registry_refuses_a_taken_name():
         bench.register(bench.Benchmark("envs", lambda *a: {}, "again"))
     with pytest.raises(ValueError, match="is taken"):
         bench.register(bench.Benchmark("all", lambda *a: {}, "reserved"))
+
+
+def test_spare_threads_stay_between_one_and_the_most_asked():
+    from hevbook.provenance import idle_cpus, spare_threads
+
+    idle = idle_cpus(0.05)
+    assert 0.0 <= idle <= os.cpu_count()
+    assert 1 <= spare_threads(most=2, window_s=0.05) <= 2
+    assert spare_threads(most=1, window_s=0.05) == 1
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="most must be a positive integer"):
+            spare_threads(most=bad)
+    with pytest.raises(ValueError, match="window_s must be a positive"):
+        idle_cpus(0)

@@ -5,6 +5,7 @@ import dataclasses
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -369,3 +370,38 @@ def test_floor_projection_agrees_with_the_renderers_cameras():
         np.testing.assert_allclose(v[k][inside], uv[..., 1][inside], atol=1e-2)
         checked += int(inside.sum())
     assert checked > 100
+
+
+# -- a model's maps computed once, read several ways --------------------------------------------
+
+def test_predictions_read_as_the_model_does_and_refuse_samples_not_predicted(grounded_dataset):
+    from hevbook.perception import Predictions, evaluate
+    from hevbook.perception.calibration import reliability_curve, score_predictor
+
+    dataset = open_dataset(grounded_dataset, include_poses=True)
+    model = _model(dataset, "estimated")
+    calibration, report = [0, 1, 2], [3, 4, 5]  # episode 0, episode 1
+    stored = Predictions(model, dataset, [*calibration, *report], batch_size=2)
+    assert len(stored) == 6 and stored.probabilities.shape[0] == 6 and stored.model is model
+    # every reading gives what the model gives: the scores, the pose error, the reliability
+    assert score_predictor(stored, dataset, calibration, report) == \
+        score_predictor(model, dataset, calibration, report)
+    direct, cached = evaluate(model, dataset, report), evaluate(stored, dataset, report)
+    assert cached == direct and "pose/metres" in cached
+    curves = [reliability_curve(p, dataset, report) for p in (stored, model)]
+    assert curves[0].keys() == curves[1].keys()
+    for c in curves[0]:  # the same cells in each bin; means up to the order of summation
+        assert np.array_equal(curves[0][c]["count"], curves[1][c]["count"])
+        for key in ("mean_predicted", "observed"):
+            assert np.allclose(curves[0][c][key], curves[1][c][key], equal_nan=True)
+    # a sample it did not predict, and bad input, are refused by name
+    part = Predictions(model, dataset, calibration)
+    with pytest.raises(ValueError, match="episode seed .* step 0 is not among the 3 predicted"):
+        evaluate(part, dataset, report)
+    with pytest.raises(ValueError, match="repeated"):
+        Predictions(model, dataset, [0, 0])
+    with pytest.raises(ValueError, match="at least one sample"):
+        Predictions(model, dataset, [])
+    with pytest.raises(ValueError, match="predictor must be"):
+        Predictions("model", dataset, [0])
+

@@ -397,7 +397,7 @@ def report_scores(model, prior, path: str, target: str, name: str) -> dict:
     from ..data import open_dataset, split_by_episode
     from ..perception import empty_probabilities
     from ..perception.calibration import score_predictor
-    from ..perception.train import evaluate
+    from ..perception.train import Predictions, evaluate
     from .grid import REPORT_SPLIT_SEED, REPORTED_FRACTION
 
     rs = open_dataset(path, target=target, include_poses=model.config.grounding != "none")
@@ -408,12 +408,14 @@ def report_scores(model, prior, path: str, target: str, name: str) -> dict:
              "calibration_samples": len(calibration), "reported_samples": len(reported),
              "calibration_episodes": len(set(rs.episode_of_sample[calibration].tolist())),
              "reported_episodes": len(set(rs.episode_of_sample[reported].tolist()))}
-    for who, predictor in (("model", model), ("prior", prior.occupancy_probabilities),
+    # the model's maps and poses are computed once, for the scores and the pose error both
+    predicted = Predictions(model, rs, [*calibration, *reported])
+    for who, predictor in (("model", predicted), ("prior", prior.occupancy_probabilities),
                            ("empty", empty_probabilities)):
         block[who] = score_predictor(predictor, rs, calibration, reported, cells=cells)
     block["pose"] = None
     if model.config.grounding == "estimated":
-        errors = evaluate(model, rs, reported)
+        errors = evaluate(predicted, rs, reported)
         block["pose"] = {k.split("/", 1)[1]: v for k, v in errors.items()
                          if k.startswith("pose/")}
     return block

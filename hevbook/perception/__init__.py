@@ -11,7 +11,9 @@
   cells), and reliability diagrams (:func:`~hevbook.perception.calibration.reliability_curve`,
   :func:`~hevbook.perception.calibration.plot_reliability`);
 * :func:`~hevbook.perception.train.train_perception` (``hevbook train-perception``),
-  :func:`~hevbook.perception.train.evaluate`, :func:`~hevbook.perception.train.load_model`.
+  :func:`~hevbook.perception.train.evaluate`, :func:`~hevbook.perception.train.load_model`,
+  and :class:`~hevbook.perception.train.Predictions` (a model's maps computed once, to read
+  them several ways).
 """
 
 from .baselines import MapPrior, empty_probabilities
@@ -20,11 +22,11 @@ from .calibration import (ReliabilityMeter, calibrate_thresholds, plot_reliabili
 from .losses import sigmoid_focal_loss
 from .metrics import THRESHOLDS, IoUMeter, iou_counts
 from .model import BACKBONES, HEVCVT, HEVCVTConfig, ray_directions
-from .train import (PerceptionTrainConfig, collate, evaluate, load_model, model_probabilities,
-                    train_perception)
+from .train import (PerceptionTrainConfig, Predictions, collate, evaluate, load_model,
+                    model_probabilities, train_perception)
 
 __all__ = ["BACKBONES", "HEVCVT", "HEVCVTConfig", "IoUMeter", "MapPrior", "PerceptionTrainConfig",
-           "ReliabilityMeter", "THRESHOLDS", "calibrate_thresholds", "collate",
+           "Predictions", "ReliabilityMeter", "THRESHOLDS", "calibrate_thresholds", "collate",
            "empty_probabilities", "evaluate", "iou_counts", "load_model", "model_probabilities",
            "plot_reliability", "ray_directions", "reliability_curve", "score_predictor",
            "sigmoid_focal_loss", "train_perception"]

@@ -36,7 +36,7 @@ import torch
 
 from .metrics import THRESHOLDS, IoUMeter, check_cell_mask, iou_from_counts
 from .model import HEVCVT
-from .train import check_map_frame, collate, model_probabilities
+from .train import check_map_frame, collate, inference, model_probabilities
 
 #: thresholds :func:`calibrate_thresholds` chooses among: 0.02 to 0.98 in steps of 0.02, and 0.4.
 CANDIDATE_THRESHOLDS = tuple(sorted(set(np.round(np.arange(0.02, 0.985, 0.02), 2).tolist())
@@ -117,19 +117,12 @@ def predicted_batches(predictor, dataset, indices, batch_size: int = 16,
         raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
     predict, model = _as_predictor(predictor)
     check_map_frame(model, dataset)
-    was_training = model.training if model is not None else False
-    if model is not None:
-        model.eval()
-    try:
-        with torch.no_grad():
-            for start in tqdm(range(0, len(indices), batch_size), desc="predict",
-                              disable=not progress, file=sys.stdout, leave=False):
-                batch = collate([dataset[i] for i in indices[start:start + batch_size]])
-                yield (predict(batch).detach().cpu().float(), batch["target"],
-                       batch.get("visible"))
-    finally:
-        if model is not None:
-            model.train(was_training)
+    with inference(model):
+        for start in tqdm(range(0, len(indices), batch_size), desc="predict",
+                          disable=not progress, file=sys.stdout, leave=False):
+            batch = collate([dataset[i] for i in indices[start:start + batch_size]])
+            yield (predict(batch).detach().cpu().float(), batch["target"],
+                   batch.get("visible"))
 
 
 def _check_cells(cells, dataset) -> tuple[str, ...]:

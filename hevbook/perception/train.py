@@ -24,6 +24,7 @@ weights as one that ran straight through.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -241,17 +242,18 @@ def collate(items: list[dict]) -> dict:
 
     Returns:
         ``images`` ``(B, N, 3, H, W)``, ``intrinsics``, ``rotations`` ``(B, N, 3, 3)``,
-        ``camera_valid`` ``(B, N)``, ``target`` ``(B, classes, h, w)``, ``episode`` and
-        ``step`` as int64 ``(B,)``, and ``visible`` bool ``(B, h, w)`` and ``world_poses``
-        ``(B, agents, 3)`` where every item has them.
+        ``camera_valid`` ``(B, N)``, ``target`` ``(B, classes, h, w)``, and where every item
+        has them ``episode``, ``step`` and ``seed`` (the episode's seed) as int64 ``(B,)``,
+        ``visible`` bool ``(B, h, w)`` and ``world_poses`` ``(B, agents, 3)``.
     """
     batch = {k: torch.stack([it[k] for it in items])
              for k in ("images", "intrinsics", "rotations", "camera_valid", "target")}
     for key in ("visible", "world_poses"):
         if items and all(key in it for it in items):
             batch[key] = torch.stack([it[key] for it in items])
-    for k in ("episode", "step"):
-        batch[k] = torch.tensor([it[k] for it in items], dtype=torch.int64)
+    for k in ("episode", "step", "seed"):
+        if items and all(k in it for it in items):
+            batch[k] = torch.tensor([it[k] for it in items], dtype=torch.int64)
     return batch
 
 
@@ -301,6 +303,103 @@ def check_map_frame(model: HEVCVT | None, dataset) -> None:
                          f"target={model.config.map_frame!r}")
 
 
+@contextlib.contextmanager
+def inference(model: HEVCVT | None):
+    """No gradients, and ``model`` (when not ``None``) in eval mode, put back as it was."""
+    was_training = model.training if model is not None else False
+    if model is not None:
+        model.eval()
+    try:
+        with torch.no_grad():
+            yield
+    finally:
+        if model is not None:
+            model.train(was_training)
+
+
+class Predictions:
+    """A predictor's maps, and a model's estimated poses, on samples of a dataset, computed
+    once and then a predictor itself.
+
+    Reading one model several ways (:func:`~hevbook.perception.calibration.score_predictor`,
+    :func:`~hevbook.perception.calibration.reliability_curve`, :func:`evaluate` at more
+    thresholds, the pose error) runs its forward pass each time, and on a CPU that pass is most
+    of the cost. A ``Predictions`` runs it once. Called on a batch of the same samples it
+    returns their stored probabilities, found by each sample's episode seed and step (one
+    sample per decision, and no two datasets of a grid share an episode seed), and sets
+    ``world_poses`` as :func:`model_probabilities` does.
+
+    Args:
+        predictor: an :class:`~hevbook.perception.model.HEVCVT` or a
+            ``predict(batch) -> probabilities``.
+        dataset: a :class:`~hevbook.data.dataset.PerceptionDataset` (opened with
+            ``include_poses=True`` for a true-pose model, or to keep the estimated poses).
+        indices: the samples to predict.
+        batch_size: samples per batch.
+        progress: show a progress bar (on stdout).
+
+    Attributes:
+        probabilities: ``(samples, classes, h, w)`` float32, in the order of ``indices``.
+        model: the model behind the predictor (``None`` for a baseline).
+
+    Raises:
+        ValueError: for no samples, a bad batch size, a repeated sample, or a model on another
+            frame's maps; when called, for a batch holding a sample not predicted.
+    """
+
+    def __init__(self, predictor, dataset, indices, batch_size: int = 16,
+                 progress: bool = False):
+        from tqdm import tqdm
+
+        indices = [int(i) for i in indices]
+        if not indices:
+            raise ValueError("Predictions needs at least one sample")
+        if len(set(indices)) != len(indices):
+            raise ValueError(f"Predictions got {len(indices) - len(set(indices))} repeated "
+                             f"sample index(es); give each sample once")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        if isinstance(predictor, HEVCVT):
+            self.model, predict = predictor, model_probabilities(predictor)
+        elif callable(predictor):
+            self.model, predict = getattr(predictor, "model", None), predictor
+        else:
+            raise ValueError(f"predictor must be an HEVCVT or a callable predict(batch) -> "
+                             f"probabilities, got {predictor!r}")
+        check_map_frame(self.model, dataset)
+        maps, poses, keys = [], [], []
+        with inference(self.model):
+            for start in tqdm(range(0, len(indices), batch_size), desc="predict",
+                              disable=not progress, file=sys.stdout, leave=False):
+                batch = collate([dataset[i] for i in indices[start:start + batch_size]])
+                maps.append(predict(batch).detach().cpu().float())
+                estimated = getattr(predict, "world_poses", None)
+                poses.append(None if estimated is None else estimated.detach().cpu())
+                keys.extend(zip(batch["seed"].tolist(), batch["step"].tolist()))
+        self.probabilities = torch.cat(maps)
+        self._poses = None if any(p is None for p in poses) else torch.cat(poses)
+        self._row = {key: row for row, key in enumerate(keys)}
+        if len(self._row) != len(keys):
+            raise ValueError("two of the samples share an episode seed and step; Predictions "
+                             "needs one sample per decision")
+        self.world_poses = None
+
+    def __len__(self) -> int:
+        return len(self._row)
+
+    def __call__(self, batch: dict) -> torch.Tensor:
+        keys = list(zip(batch["seed"].tolist(), batch["step"].tolist()))
+        missing = [k for k in keys if k not in self._row]
+        if missing:
+            seed, step = missing[0]
+            raise ValueError(f"the sample of episode seed {seed}, step {step} is not among the "
+                             f"{len(self)} predicted ({len(missing)} of this batch's "
+                             f"{len(keys)} are not)")
+        rows = torch.tensor([self._row[k] for k in keys], dtype=torch.int64)
+        self.world_poses = None if self._poses is None else self._poses[rows]
+        return self.probabilities[rows]
+
+
 def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRESHOLDS,
              progress: bool = False, visible_cells: bool = False,
              class_thresholds: dict | None = None) -> dict:
@@ -310,7 +409,8 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
         predictor: an :class:`~hevbook.perception.model.HEVCVT`, or any
             ``predict(batch) -> probabilities`` (a
             :class:`~hevbook.perception.baselines.MapPrior`,
-            :func:`~hevbook.perception.baselines.empty_probabilities`).
+            :func:`~hevbook.perception.baselines.empty_probabilities`, a model's
+            :class:`Predictions`).
         dataset: a :class:`~hevbook.data.dataset.PerceptionDataset`.
         indices: the samples (e.g. the validation side of the split).
         batch_size: samples per batch.
@@ -345,32 +445,25 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
     check_map_frame(model, dataset)
     if isinstance(predictor, HEVCVT):
         predictor = model_probabilities(predictor)
-    was_training = model.training if model is not None else False
-    if model is not None:
-        model.eval()
     meter = IoUMeter(dataset.manifest["classes"], thresholds, class_thresholds)
     seen = IoUMeter(dataset.manifest["classes"], thresholds, class_thresholds) \
         if visible_cells else None
     metres, degrees = [], []
-    try:
-        with torch.no_grad():
-            for start in tqdm(range(0, len(indices), batch_size), desc="validate",
-                              disable=not progress, file=sys.stdout, leave=False):
-                batch = collate([dataset[i] for i in indices[start:start + batch_size]])
-                probabilities = predictor(batch)
-                meter.update(probabilities, batch["target"])
-                estimated = getattr(predictor, "world_poses", None)
-                if (model is not None and model.config.grounding == "estimated"
-                        and estimated is not None and "world_poses" in batch):
-                    alive = agent_alive(batch["camera_valid"], model.config.cameras_per_agent)
-                    m, d = pose_errors(estimated.cpu(), batch["world_poses"], alive)
-                    metres.append(m)
-                    degrees.append(d)
-                if seen is not None:
-                    seen.update(probabilities, batch["target"], batch["visible"])
-    finally:
-        if model is not None:
-            model.train(was_training)
+    with inference(model):
+        for start in tqdm(range(0, len(indices), batch_size), desc="validate",
+                          disable=not progress, file=sys.stdout, leave=False):
+            batch = collate([dataset[i] for i in indices[start:start + batch_size]])
+            probabilities = predictor(batch)
+            meter.update(probabilities, batch["target"])
+            estimated = getattr(predictor, "world_poses", None)
+            if (model is not None and model.config.grounding == "estimated"
+                    and estimated is not None and "world_poses" in batch):
+                alive = agent_alive(batch["camera_valid"], model.config.cameras_per_agent)
+                m, d = pose_errors(estimated.cpu(), batch["world_poses"], alive)
+                metres.append(m)
+                degrees.append(d)
+            if seen is not None:
+                seen.update(probabilities, batch["target"], batch["visible"])
     out = meter.compute()
     out["samples"] = len(indices)
     if metres:
