@@ -87,18 +87,30 @@ def test_the_grids_hold_the_settings_the_tables_need():
     limits = {"push_block": 50, "dungeon_escape": 600}  # tiny's limit, the env's own
     samples = sum(d.episodes * d.decisions for m in models.values() for d in (m.dataset, m.report))
     assert samples == 3 * (2000 + 400) * 10
-    measured = importlib.import_module("hevbook.experiments.grid")._COST
-    assert cost["cpu_hours"]["loop_grounded"] == pytest.approx((
-        sum(map(experiments.training_cost, models.values()))
-        + sum(r.episodes * limits[r.env] for r in grounded_loop) * measured["loop_decision_s"]
-        + samples * measured["visibility_record_factor"] * measured["record_sample_s"]) / 3600)
-    assert cost["runs"]["grounded"] == len(grounded_grid("book"))
-    assert cost["cpu_hours"]["grounded"] == pytest.approx(
-        sum(map(experiments.training_cost, grounded_grid("book"))) / 3600)
-    assert cost["cpu_hours"]["marl"] == pytest.approx(
-        sum(map(experiments.training_cost, marl)) / 3600)
     pb, pc = (next(r for r in perception if r.env == e and r.steps == 3000)
               for e in ("push_block", "planar_construction"))
+    measured = importlib.import_module("hevbook.experiments.grid")._COST
+    visible_sample_s = measured["visibility_record_factor"] * measured["record_sample_s"]
+    assert cost["cpu_hours"]["loop_grounded"] == pytest.approx((
+        sum(experiments.training_cost(m) + experiments.scoring_cost(m) for m in models.values())
+        + sum(r.episodes * limits[r.env] for r in grounded_loop) * measured["loop_decision_s"]
+        + samples * visible_sample_s) / 3600)
+    grounded = grounded_grid("book")
+    assert cost["runs"]["grounded"] == len(grounded)
+    sets = {d.name: d for r in grounded for d in (r.dataset, r.report, r.heldout) if d}
+    assert cost["cpu_hours"]["grounded"] == pytest.approx((
+        sum(experiments.training_cost(r) + experiments.scoring_cost(r) for r in grounded)
+        + sum(d.episodes * d.decisions for d in sets.values()) * visible_sample_s) / 3600)
+    # a grounded run: 4,000 steps at the measured step cost, and its report set scored
+    lead = grounded[0]
+    assert experiments.training_cost(lead) == pytest.approx(4000 * 0.78)
+    assert experiments.scoring_cost(lead) == pytest.approx(4000 * measured["score_sample_s"])
+    assert experiments.scoring_cost(pb) == 0.0  # the first grid scores during training
+    # issue 20's grids within its 25 CPU-hours by the cost model
+    assert cost["cpu_hours"]["grounded"] + cost["cpu_hours"]["loop_grounded"] <= \
+        experiments.GROUNDED_BUDGET_CPU_HOURS
+    assert cost["cpu_hours"]["marl"] == pytest.approx(
+        sum(map(experiments.training_cost, marl)) / 3600)
     assert experiments.training_cost(pc) > experiments.training_cost(pb)  # a larger map
     with pytest.raises(ValueError, match="PerceptionRun or a MarlRun"):
         experiments.training_cost(experiments.grid("loop", "book")[0])
@@ -322,7 +334,17 @@ def test_the_grounded_grid_answers_its_question_first_and_leaves_the_old_ids_alo
     planar = [r for r in grounded if r.env == "planar_construction"]
     assert all(r.heldout.name == "planar_construction-heldout-colours-short" for r in planar)
     assert planar[0].heldout.options["color_hues"] == [300.0, 360.0]
-    assert len(grounded) == 3 * 5 + 4 * 3 * 3  # PB fixed: 5 a seed; 4 more rows, 3 frames x 3
+    # every seed for the cells Table 2 turns on, the first seed for the rest: 21 runs
+    every = set(experiments.GROUNDED_EVERY_SEED)
+    for r in grounded:
+        assert r.seed == 0 or (r.dataset.name, r.target) in every, r.id
+    for name, target in every:
+        assert sorted(r.seed for r in grounded if (r.dataset.name, r.target) == (name, target)
+                      and r.grounding == "estimated") == [0, 1, 2]
+    assert {r.dataset.name for r in grounded} == {
+        "push_block-fixed-short", "push_block-rotated-short", "dungeon_escape-fixed-short",
+        "dungeon_escape-rotated-short", "planar_construction-short"}
+    assert len(grounded) == 5 + 2 * 2 + 1 + 6 + 5
     with pytest.raises(ValueError, match="unknown grounding 'gps'"):
         experiments.PerceptionRun("ci", spec, "world", 0, 4, grounding="gps")
     with pytest.raises(ValueError, match="needs episode_steps"):

@@ -508,18 +508,34 @@ def perception_grid(profile: str) -> list[PerceptionRun]:
 
 
 #: the ablations beside the grounded model, trained on Push Block with the arena fixed in the
-#: world frame for every seed: the paper's variant (no pose) and the true-pose ceiling.
+#: world frame: the paper's variant (no pose) and the true-pose ceiling.
 GROUNDING_ABLATIONS = ("none", "true")
+#: the cells of the grounded grid that get every seed of the profile, as (dataset, target);
+#: every other cell gets the first seed. Table 2's comparison in the paper's setting (the arena
+#: fixed) turns on these: the world frame of every env, and Push Block's ego frame beside it.
+#: Every seed of every cell would cost about 47 CPU-hours of training and scoring by the measured costs
+#: (:data:`_COST`); issue 20 allows 25 (:data:`GROUNDED_BUDGET_CPU_HOURS`).
+GROUNDED_EVERY_SEED = (("push_block-fixed-short", "world"), ("push_block-fixed-short", "ego"),
+                       ("dungeon_escape-fixed-short", "world"),
+                       ("planar_construction-short", "world"))
 
 
 def grounded_grid(profile: str) -> list[PerceptionRun]:
     """The grounded grid (Table 2 again): HEV-CVT with an estimated pose
-    (``grounding="estimated"``) on the short-episode datasets, every frame and seed, each run
-    reported on its report dataset, in an order whose first part answers the question: Push
-    Block with the arena fixed, seed 0, world and ego frames, then the paper's variant and the
-    true-pose ceiling (:data:`GROUNDING_ABLATIONS`, world frame), then ego_forward; then seeds 1
-    and 2 of the same; then Push Block rotated, Dungeon Escape (fixed and rotated, seed by
-    seed) and Planar Construction (also scored on held-out colours).
+    (``grounding="estimated"``) on the short-episode datasets, each run reported on its report
+    dataset, in an order whose first part answers the question.
+
+    * Push Block with the arena fixed, seed 0: world and ego frames, the paper's variant and
+      the true-pose ceiling (:data:`GROUNDING_ABLATIONS`, world frame), ego_forward; then
+      seeds 1 and 2 of world and ego;
+    * Push Block rotated, world frame (the harder row);
+    * Dungeon Escape fixed, seed 0 of every frame, rotated in the world frame, then the fixed
+      world frame's seeds 1 and 2;
+    * Planar Construction (also scored on held-out colours), seed 0 of every frame, then the
+      world frame's seeds 1 and 2.
+
+    The cells of :data:`GROUNDED_EVERY_SEED` get every seed of the profile, the others its
+    first, so that the grid fits its budget.
 
     Args:
         profile: ``"ci"``, ``"book"`` or ``"paper"``.
@@ -541,20 +557,21 @@ def grounded_grid(profile: str) -> list[PerceptionRun]:
                              report=d[name + "-report"],
                              settings=grounded_settings(profile, spec.env))
 
-    seeds = s["perception_seeds"]
-    runs = []
-    for seed in seeds:
-        fixed = "push_block-fixed-short"
-        runs += [run(fixed, "world", seed), run(fixed, "ego", seed)]
-        runs += [run(fixed, "world", seed, g) for g in GROUNDING_ABLATIONS]
-        runs.append(run(fixed, "ego_forward", seed))
-    groups = [("push_block-rotated-short",),
-              ("dungeon_escape-fixed-short", "dungeon_escape-rotated-short"),
-              ("planar_construction-short",)]
-    for names in groups:
-        for seed in seeds:
-            for name in names:
-                runs += [run(name, target, seed) for target in FRAMES]
+    first, *more = s["perception_seeds"]
+    fixed = "push_block-fixed-short"
+    runs = [run(fixed, "world", first), run(fixed, "ego", first)]
+    runs += [run(fixed, "world", first, g) for g in GROUNDING_ABLATIONS]
+    runs.append(run(fixed, "ego_forward", first))
+    runs += [run(fixed, target, seed) for seed in more for target in ("world", "ego")]
+    runs.append(run("push_block-rotated-short", "world", first))
+    for name, rotated in (("dungeon_escape-fixed-short", "dungeon_escape-rotated-short"),
+                          ("planar_construction-short", None)):
+        runs += [run(name, target, first) for target in FRAMES]
+        if rotated is not None:
+            runs.append(run(rotated, "world", first))
+        runs += [run(name, "world", seed) for seed in more]
+    every = [(r.dataset.name, r.target) for r in runs if r.seed != first]
+    assert set(every) <= set(GROUNDED_EVERY_SEED), every  # the order above keeps the rule
     return runs
 
 
@@ -743,19 +760,25 @@ def find_run(kind: str, profile: str, run_id: str):
 #: out (Push Block ``tiny`` 0.63, its ego frame 0.65; Dungeon Escape ``book`` 1.00; Planar
 #: Construction ``book`` 1.10; before them the grid's own runs took 0.94, 1.21 and 1.24).
 #: Recording and closed-loop costs count every episode to its limit: an upper bound.
-#: A grounded model's step (pose head, bearing and range biases) costs ``grounded_step_factor``
-#: times the paper variant's, and a sample recorded with visibility and occlusion
-#: ``visibility_record_factor`` times one without. Both are ratios measured beside each other in
-#: one process on this 2-core machine while others used it (2026-12-18; Push Block fixed,
-#: 120 x 56, short episodes of 10 decisions): the fastest of four alternating 15-step runs of
-#: each model (batch 8, one thread, shuffled, east-west flip 0.5) took 0.575 s a step for the
-#: paper variant, 0.564 grounded and 0.544 with the true pose; 60 samples recorded took
-#: 0.036 s each with visibility and occlusion, 0.016 without. The floor projection adds about
-#: 30 % to a grounded step (three forward and backward passes of batch 8 beside each other,
-#: 0.86 s without it and 1.18 s with it, on a busy machine).
+#: A sample recorded with visibility and occlusion costs ``visibility_record_factor`` times one
+#: without (60 samples of Push Block fixed, 120 x 56: 0.036 s each with them, 0.016 without,
+#: one process while others used the machine, 2026-12-18).
+#: The grounded grid's runs (short-episode datasets, shuffled, the east-west flip, a pose head,
+#: bearing and range biases and the floor projection) cost ``grounded_step_s`` a step: each env's
+#: finished 4,000-step runs' training wall time over their steps, one thread beside one or two
+#: other runs (2026-12-18; Push Block fixed world seeds 0 and 1 and ego seed 0: 0.778, 0.927,
+#: 0.774 s; Dungeon Escape fixed world seed 0: 0.604 s). Planar Construction's has not been
+#: measured: Push Block's times the paper variant's ratio between them (0.449 / 0.315). The
+#: paper variant and the true-pose ceiling in that grid are counted at the same cost (a step of
+#: either measured within 2 % of a grounded one without the floor projection). Their scoring
+#: costs ``score_sample_s`` a sample of the report set (and of the held-out colours): a forward
+#: pass each, the model's maps computed once (Push Block fixed world seed 0: 284 s for 6,000
+#: forward passes, before :class:`~hevbook.perception.train.Predictions` saved the pose pass).
 _COST = {"perception_step_s": {"push_block": 0.315, "dungeon_escape": 0.315,
                                "planar_construction": 0.449},
-         "grounded_step_factor": 1.3,
+         "grounded_step_s": {"push_block": 0.78, "dungeon_escape": 0.60,
+                             "planar_construction": round(0.78 * 0.449 / 0.315, 2)},
+         "score_sample_s": 0.047,
          "record_sample_s": 0.01, "visibility_record_factor": 2.2, "loop_decision_s": 0.02,
          "marl_kilostep_s": {"push_block": 0.63, "dungeon_escape": 1.00,
                              "planar_construction": 1.10}}
@@ -775,11 +798,34 @@ def training_cost(run) -> float:
         ValueError: for another kind of run.
     """
     if isinstance(run, PerceptionRun):
-        factor = _COST["grounded_step_factor"] if run.grounding != "none" else 1.0
-        return run.steps * _COST["perception_step_s"][run.dataset.env] * factor
+        if run.report is not None:  # the grounded grid's (and the grounded loop's models)
+            return run.steps * _COST["grounded_step_s"][run.dataset.env]
+        return run.steps * _COST["perception_step_s"][run.dataset.env]
     if isinstance(run, MarlRun):
         return run.steps / 1000 * _COST["marl_kilostep_s"][run.env]
     raise ValueError(f"training_cost needs a PerceptionRun or a MarlRun, got {run!r}")
+
+
+def scoring_cost(run: PerceptionRun) -> float:
+    """The estimated seconds of scoring a perception run on its report set and its held-out
+    colours (a forward pass a sample, ``_COST["score_sample_s"]``); 0 for a run without a report
+    set (the first grid's, scored on its validation split during training).
+
+    Args:
+        run: a :class:`PerceptionRun`.
+
+    Returns:
+        Seconds.
+
+    Raises:
+        ValueError: for another kind of run.
+    """
+    if not isinstance(run, PerceptionRun):
+        raise ValueError(f"scoring_cost needs a PerceptionRun, got {run!r}")
+    if run.report is None:
+        return 0.0
+    sets = [run.report] + ([run.heldout] if run.heldout is not None else [])
+    return sum(d.episodes * d.decisions for d in sets) * _COST["score_sample_s"]
 
 
 #: the CPU-hours the ``book`` grid was meant to fit in (on this project's 2-core machine).
@@ -798,11 +844,12 @@ def grid_cost(profile: str) -> dict:
     Returns:
         ``{"runs": {kind: n}, "cpu_hours": {part: hours}, "total_cpu_hours"}`` (``runs``'s
         ``perception`` counts both perception grids, ``grounded`` the second); the parts are
-        ``perception`` (the first grid), ``grounded`` (:func:`grounded_grid`), ``loop`` (the
-        closed loop on the paper variant's maps: its models and its play), ``loop_grounded``
-        (the same teams on the grounded models' maps: those models, their recordings and the
-        play; counted apart, as ``grounded`` is, being issue 20's), ``marl`` and ``datasets``
-        (every other recording). ``runs`` also counts ``loop`` and ``loop_grounded`` runs.
+        ``perception`` (the first grid), ``grounded`` (:func:`grounded_grid`: training,
+        scoring and its datasets' recording), ``loop`` (the closed loop on the paper variant's
+        maps: its models and its play), ``loop_grounded`` (the same teams on the grounded
+        models' maps: those models, their scoring and recordings, and the play; counted apart,
+        as ``grounded`` is, being issue 20's), ``marl`` and ``datasets`` (every other
+        recording). ``runs`` also counts ``loop`` and ``loop_grounded`` runs.
     """
     grounded = grounded_grid(profile)
     perception = perception_grid(profile)[:-len(grounded) or None]
@@ -816,7 +863,8 @@ def grid_cost(profile: str) -> dict:
         # played to the team's decision limit
         play = sum(r.episodes * _episode_limit(r.team.env, r.team.preset)
                    for r in runs) * _COST["loop_decision_s"]
-        loop_parts[part] = (runs, models, sum(map(training_cost, models.values())) + play)
+        loop_parts[part] = (runs, models, sum(training_cost(m) + scoring_cost(m)
+                                              for m in models.values()) + play)
 
     def recording(specs):
         return sum(d.episodes * d.decisions * (_COST["visibility_record_factor"]
@@ -825,9 +873,13 @@ def grid_cost(profile: str) -> dict:
 
     paper_models = loop_parts["loop"][1].values()
     grounded_models = loop_parts["loop_grounded"][1].values()
-    record = recording(list(datasets(profile).values()) + [m.dataset for m in paper_models])
+    grounded_sets = {d.name: d for r in grounded for d in (r.dataset, r.report, r.heldout)
+                     if d is not None}
+    record = recording([d for n, d in datasets(profile).items() if n not in grounded_sets]
+                       + [m.dataset for m in paper_models])
     hours = {"perception": sum(map(training_cost, perception)) / 3600,
-             "grounded": sum(map(training_cost, grounded)) / 3600,
+             "grounded": (sum(training_cost(r) + scoring_cost(r) for r in grounded)
+                          + recording(grounded_sets.values())) / 3600,
              "loop": loop_parts["loop"][2] / 3600,
              "loop_grounded": (loop_parts["loop_grounded"][2] + recording(
                  [d for m in grounded_models for d in (m.dataset, m.report)])) / 3600,
