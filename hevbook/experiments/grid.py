@@ -513,8 +513,9 @@ GROUNDING_ABLATIONS = ("none", "true")
 #: the cells of the grounded grid that get every seed of the profile, as (dataset, target);
 #: every other cell gets the first seed. Table 2's comparison in the paper's setting (the arena
 #: fixed) turns on these: the world frame of every env, and Push Block's ego frame beside it.
-#: Every seed of every cell would cost about 47 CPU-hours of training and scoring by the measured costs
-#: (``_COST``); the grounded grids may spend 25 (:data:`GROUNDED_BUDGET_CPU_HOURS`).
+#: Every seed of every cell would cost about 47 CPU-hours of training and scoring by the
+#: measured costs (``_COST``); the grounded grids may spend 25
+#: (:data:`GROUNDED_BUDGET_CPU_HOURS`).
 GROUNDED_EVERY_SEED = (("push_block-fixed-short", "world"), ("push_block-fixed-short", "ego"),
                        ("dungeon_escape-fixed-short", "world"),
                        ("planar_construction-short", "world"))
