@@ -74,7 +74,8 @@ def _cpu_times() -> tuple[int, int, int] | None:
             lines = f.read().splitlines()
     except OSError:
         return None
-    fields = [int(v) for v in lines[0].split()[1:9]]  # user nice system idle iowait irq softirq steal
+    # user, nice, system, idle, iowait, irq, softirq, steal
+    fields = [int(v) for v in lines[0].split()[1:9]]
     cpus = sum(1 for line in lines if line.startswith("cpu") and line[3:4].isdigit())
     return fields[3] + fields[4], sum(fields), cpus
 
