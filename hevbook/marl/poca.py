@@ -52,6 +52,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ..data.format import write_atomic
+from .convergence import ConvergenceRule
 from .networks import DEFAULT_CONV, GridEncoder, action_branches, init_layer, mlp
 
 
@@ -1122,6 +1123,8 @@ CHECKPOINT = "checkpoint.pt"
 #: the actor alone, written beside every checkpoint: all a trained team needs to play.
 POLICY = "policy.pt"
 CONFIG = "config.json"
+#: the convergence rule of a run that trains until flat (``train_poca(convergence=...)``).
+CONVERGENCE = "convergence.json"
 LOG = "log.csv"
 #: the commands that made a run, with their commits (written by ``hevbook train``).
 COMMANDS = "commands.json"
@@ -1226,8 +1229,12 @@ def _write_log(path: str, rows: list[dict]) -> None:
 
 def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: bool = False,
                progress: bool = True, checkpoint_every: int = 10,
-               on_update: Callable[[dict], None] | None = None) -> dict:
-    """Train MA-POCA until ``total_agent_steps`` agent steps, checkpointing into ``out``.
+               on_update: Callable[[dict], None] | None = None,
+               convergence: ConvergenceRule | None = None,
+               max_agent_steps: int | None = None) -> dict:
+    """Train MA-POCA until ``total_agent_steps`` agent steps, checkpointing into ``out``; with
+    a ``convergence`` rule, on past them until the training success is flat or
+    ``max_agent_steps`` is reached.
 
     ``out`` holds ``config.json``, ``checkpoint.pt`` (actor, critic and optimiser
     ``state_dict`` objects, counters and random states, written atomically every
@@ -1238,6 +1245,12 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
     curriculum stage and random streams are restored; the env copies start new episodes (the
     episodes in flight are not saved).
 
+    The learning rate, beta and epsilon go from their first to their final values over
+    ``total_agent_steps``. A run with a ``convergence`` rule then keeps training at the final
+    values (a constant tail: give ``lr_final`` a floor above 0), checking the rule after every
+    update, and stops when it holds or at ``max_agent_steps``; the rule is saved as
+    ``convergence.json`` beside the config.
+
     Args:
         config: the run's hyperparameters.
         total_agent_steps: stop after this many agent steps (decisions of live agents).
@@ -1246,13 +1259,18 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
         progress: show a progress bar.
         checkpoint_every: updates between checkpoints.
         on_update: called with each update's log row.
+        convergence: train on past ``total_agent_steps`` until this rule holds
+            (:class:`~hevbook.marl.convergence.ConvergenceRule`); ``None``: stop there.
+        max_agent_steps: with ``convergence``, the cap (at least ``total_agent_steps``).
 
     Returns:
-        The last log row.
+        The last log row; with ``convergence``, also ``"convergence"``: the rule's
+        :meth:`~hevbook.marl.convergence.ConvergenceRule.check` at the end (its
+        ``converged`` is false for a run stopped by the cap).
 
     Raises:
         ValueError: bad arguments, a non-empty ``out`` without ``resume``, or a ``resume``
-            whose saved config differs from ``config`` (other than in ``threads``).
+            whose saved config (other than in ``threads``) or convergence rule differs.
     """
     from tqdm import tqdm
 
@@ -1260,6 +1278,21 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
             or total_agent_steps < 1:
         raise ValueError(f"total_agent_steps must be a positive integer, got "
                          f"{total_agent_steps!r}")
+    if convergence is None:
+        if max_agent_steps is not None:
+            raise ValueError(f"max_agent_steps ({max_agent_steps!r}) needs a convergence "
+                             f"rule; without one the run stops at total_agent_steps")
+        cap = total_agent_steps
+    else:
+        if not isinstance(convergence, ConvergenceRule):
+            raise ValueError(f"convergence must be a ConvergenceRule or None, got "
+                             f"{convergence!r}")
+        if isinstance(max_agent_steps, bool) or not isinstance(max_agent_steps, int) \
+                or max_agent_steps < total_agent_steps:
+            raise ValueError(f"max_agent_steps must be an integer of at least "
+                             f"total_agent_steps ({total_agent_steps}), got "
+                             f"{max_agent_steps!r}")
+        cap = max_agent_steps
     if checkpoint_every < 1:
         raise ValueError(f"checkpoint_every must be positive, got {checkpoint_every!r}")
     torch.set_num_threads(config.threads)
@@ -1277,7 +1310,16 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
     elif resume is False and set(os.listdir(out)) - {COMMANDS}:
         raise ValueError(f"run directory {out!r} is not empty; allowed: a new or empty "
                          f"directory, or resume=True to continue the run in it")
+    rule_path = os.path.join(out, CONVERGENCE)
+    rule_text = convergence.to_json() if convergence is not None else None
+    if state is not None:
+        saved_rule = open(rule_path).read() if os.path.exists(rule_path) else None
+        if saved_rule != rule_text:
+            raise ValueError(f"--resume with another convergence rule than the run in {out!r}: "
+                             f"{saved_rule} (saved), {rule_text} (given)")
     write_atomic(os.path.join(out, CONFIG), lambda f: f.write(config.to_json().encode()))
+    if rule_text is not None:
+        write_atomic(rule_path, lambda f: f.write(rule_text.encode()))
 
     torch.manual_seed(config.seed)
     stages = config.stages()
@@ -1349,12 +1391,19 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
     except ImportError:  # TensorBoard is optional
         pass
 
+    def done() -> bool:
+        if counters["agent_steps"] >= cap:
+            return True
+        if counters["agent_steps"] < total_agent_steps:
+            return False
+        return convergence.check(rows)["converged"]  # past the nominal steps: a rule is set
+
     bar = tqdm(total=total_agent_steps, initial=min(counters["agent_steps"], total_agent_steps),
                disable=not progress, unit=" agent steps", dynamic_ncols=True)
     row = rows[-1] if rows else {}
     try:
         start_stage()
-        while counters["agent_steps"] < total_agent_steps:
+        while not done():
             start = time.perf_counter()
             frac = counters["agent_steps"] / total_agent_steps
             lr = _schedule(config.lr, config.lr_final, frac)
@@ -1393,7 +1442,7 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
                         writer.add_scalar(k, v, counters["agent_steps"])
             if on_update is not None:
                 on_update(row)
-            bar.update(min(steps, total_agent_steps - bar.n))
+            bar.update(max(0, min(steps, total_agent_steps - bar.n)))
             bar.set_postfix(success=f"{row['success']:.2f}", ret=f"{row['return']:.2f}",
                             stage=counters["stage"])
             promote = (counters["stage"] + 1 < len(stages)
@@ -1417,4 +1466,6 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
         if collector is not None:
             collector.close()
     checkpoint()
+    if convergence is not None:
+        row = {**row, "convergence": convergence.check(rows)}
     return row

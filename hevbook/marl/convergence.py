@@ -1,0 +1,127 @@
+"""When a team has finished learning, and how fast it got there.
+
+A comparison of frames is about trained teams: the episode length and success of a team that has
+stopped improving. A run that stops on a fixed budget, with its learning rate decayed to zero,
+compares how fast the frames learn instead. This module separates the two:
+
+* :class:`ConvergenceRule` says whether a run's training success has gone flat: a line fitted to
+  the success over the last ``window`` of the run (by agent steps) changes by at most
+  ``tolerance`` across it, or the success is at least ``solved``.
+  :func:`~hevbook.marl.poca.train_poca` trains on past its nominal steps, at the schedule's
+  final values (a constant tail), until the rule holds or a cap is reached.
+* :func:`steps_to_success` is the learning speed: the agent steps at which the training success
+  first reaches a threshold.
+
+Both read the rows of a run's ``log.csv`` (one per update: ``agent_steps`` and ``success``, the
+success rate of the last finished episodes).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ConvergenceRule:
+    """The rule that a run's training success has gone flat.
+
+    Attributes:
+        window: the share of the run, counted in agent steps back from its last update, that
+            the line is fitted over (in (0, 1)).
+        tolerance: the most the fitted line may change across the window, in success rate.
+        solved: a success (the mean over the window) at which the run counts as converged
+            whatever its slope.
+        min_rows: the fewest updates in the window for a fit; fewer never converge.
+    """
+
+    window: float = 0.2
+    tolerance: float = 0.02
+    solved: float = 0.95
+    min_rows: int = 5
+
+    def __post_init__(self):
+        for name, low, high in (("window", 0.0, 1.0), ("tolerance", 0.0, 1.0),
+                                ("solved", 0.0, 1.0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                    or not low < value <= high:
+                raise ValueError(f"{name} must be a number in ({low:g}, {high:g}], "
+                                 f"got {value!r}")
+        if self.window >= 1.0:
+            raise ValueError(f"window must be below 1, got {self.window!r}")
+        if isinstance(self.min_rows, bool) or not isinstance(self.min_rows, int) \
+                or self.min_rows < 2:
+            raise ValueError(f"min_rows must be an integer of at least 2, got "
+                             f"{self.min_rows!r}")
+
+    def to_json(self) -> str:
+        """The rule as JSON (for the run directory)."""
+        return json.dumps(asdict(self), sort_keys=True)
+
+    def check(self, rows: list[dict]) -> dict:
+        """Whether the run of these log rows has converged.
+
+        Args:
+            rows: log rows in order, each with ``agent_steps`` and ``success`` (rows whose
+                success is not a number, before any episode finished, are skipped).
+
+        Returns:
+            ``{"converged": bool, "why": "flat" | "solved" | "rising" | "falling" |
+            "too few updates", "change": fitted change across the window (``nan`` without a
+            fit), "success": mean success over the window, "window_rows": n}``.
+        """
+        rows = [r for r in rows if _finite(r.get("success"))]
+        if not rows:
+            return {"converged": False, "why": "too few updates", "change": math.nan,
+                    "success": math.nan, "window_rows": 0}
+        end = float(rows[-1]["agent_steps"])
+        start = end * (1.0 - self.window)
+        tail = [r for r in rows if float(r["agent_steps"]) >= start]
+        steps = np.array([float(r["agent_steps"]) for r in tail])
+        success = np.array([float(r["success"]) for r in tail])
+        mean = float(success.mean())
+        out = {"converged": False, "why": "too few updates", "change": math.nan,
+               "success": mean, "window_rows": len(tail)}
+        if len(tail) < self.min_rows or steps[-1] <= steps[0]:
+            return out
+        slope = float(np.polyfit(steps, success, 1)[0])
+        out["change"] = slope * (end - start)
+        if mean >= self.solved:
+            out.update(converged=True, why="solved")
+        elif abs(out["change"]) <= self.tolerance:
+            out.update(converged=True, why="flat")
+        else:
+            out["why"] = "rising" if out["change"] > 0 else "falling"
+        return out
+
+
+def steps_to_success(rows: list[dict], threshold: float) -> int | None:
+    """The learning speed: the agent steps of the first update whose training success reaches
+    ``threshold``.
+
+    Args:
+        rows: log rows in order, each with ``agent_steps`` and ``success``.
+        threshold: a success rate in (0, 1].
+
+    Returns:
+        The agent steps, or ``None`` when the run never reached it.
+
+    Raises:
+        ValueError: for a threshold outside (0, 1].
+    """
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) \
+            or not 0.0 < threshold <= 1.0:
+        raise ValueError(f"threshold must be a success rate in (0, 1], got {threshold!r}")
+    for row in rows:
+        if _finite(row.get("success")) and float(row["success"]) >= threshold:
+            return int(row["agent_steps"])
+    return None
+
+
+def _finite(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) \
+        and math.isfinite(value)
