@@ -410,7 +410,7 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
             ``predict(batch) -> probabilities`` (a
             :class:`~hevbook.perception.baselines.MapPrior`,
             :func:`~hevbook.perception.baselines.empty_probabilities`, a model's
-            :class:`Predictions`).
+            :class:`~hevbook.perception.train.Predictions`).
         dataset: a :class:`~hevbook.data.dataset.PerceptionDataset`.
         indices: the samples (e.g. the validation side of the split).
         batch_size: samples per batch.
@@ -774,7 +774,7 @@ def count_parameters(config: HEVCVTConfig) -> int:
     return HEVCVT(config).parameter_count()
 
 
-__all__ = ["LOSS_CELLS", "RESUMABLE_CHANGES", "SAMPLERS", "PerceptionTrainConfig", "build_model",
-           "check_map_frame", "collate", "count_parameters", "dataset_geometry", "evaluate",
-           "load_model", "model_probabilities", "train_perception"]
+__all__ = ["LOSS_CELLS", "RESUMABLE_CHANGES", "SAMPLERS", "PerceptionTrainConfig", "Predictions",
+           "build_model", "check_map_frame", "collate", "count_parameters", "dataset_geometry",
+           "evaluate", "inference", "load_model", "model_probabilities", "train_perception"]
 
