@@ -305,7 +305,11 @@ def check_map_frame(model: HEVCVT | None, dataset) -> None:
 
 @contextlib.contextmanager
 def inference(model: HEVCVT | None):
-    """No gradients, and ``model`` (when not ``None``) in eval mode, put back as it was."""
+    """No gradients, and ``model`` (when not ``None``) in eval mode, put back as it was.
+
+    Args:
+        model: the model to evaluate with, or ``None`` for a baseline (no mode to set).
+    """
     was_training = model.training if model is not None else False
     if model is not None:
         model.eval()
