@@ -35,8 +35,7 @@ import numpy as np
 import torch
 
 from .metrics import THRESHOLDS, IoUMeter, check_cell_mask, iou_from_counts
-from .model import HEVCVT
-from .train import check_map_frame, collate, inference, model_probabilities
+from .train import as_predictor, check_batch_size, check_map_frame, collate, inference
 
 #: thresholds :func:`calibrate_thresholds` chooses among: 0.02 to 0.98 in steps of 0.02, and 0.4.
 CANDIDATE_THRESHOLDS = tuple(sorted(set(np.round(np.arange(0.02, 0.985, 0.02), 2).tolist())
@@ -77,16 +76,6 @@ def select_thresholds(counts, candidates) -> list[float]:
     return chosen
 
 
-def _as_predictor(predictor):
-    """``(predict(batch) -> probabilities, model or None)``."""
-    if isinstance(predictor, HEVCVT):
-        return model_probabilities(predictor), predictor
-    if not callable(predictor):
-        raise ValueError(f"predictor must be an HEVCVT or a callable predict(batch) -> "
-                         f"probabilities, got {predictor!r}")
-    return predictor, getattr(predictor, "model", None)
-
-
 def predicted_batches(predictor, dataset, indices, batch_size: int = 16,
                       progress: bool = False):
     """Run a predictor over samples of a dataset, batch by batch, without gradients (a model
@@ -113,9 +102,8 @@ def predicted_batches(predictor, dataset, indices, batch_size: int = 16,
     indices = list(indices)
     if not indices:
         raise ValueError("need at least one sample")
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
-    predict, model = _as_predictor(predictor)
+    check_batch_size(batch_size)
+    predict, model = as_predictor(predictor)
     check_map_frame(model, dataset)
     with inference(model):
         for start in tqdm(range(0, len(indices), batch_size), desc="predict",

@@ -303,6 +303,41 @@ def check_map_frame(model: HEVCVT | None, dataset) -> None:
                          f"target={model.config.map_frame!r}")
 
 
+def as_predictor(predictor):
+    """``(predict(batch) -> probabilities, model or None)`` of an
+    :class:`~hevbook.perception.model.HEVCVT` or of a callable predictor (its ``model``
+    attribute, when it has one).
+
+    Args:
+        predictor: a model, or a ``predict(batch) -> probabilities``.
+
+    Returns:
+        The predict function and the model behind it.
+
+    Raises:
+        ValueError: for a predictor that is neither.
+    """
+    if isinstance(predictor, HEVCVT):
+        return model_probabilities(predictor), predictor
+    if not callable(predictor):
+        raise ValueError(f"predictor must be an HEVCVT or a callable predict(batch) -> "
+                         f"probabilities, got {predictor!r}")
+    return predictor, getattr(predictor, "model", None)
+
+
+def check_batch_size(batch_size) -> None:
+    """Refuse a batch size that is not a positive integer, naming it.
+
+    Args:
+        batch_size: the value to check.
+
+    Raises:
+        ValueError: for anything but a positive integer.
+    """
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+
+
 @contextlib.contextmanager
 def inference(model: HEVCVT | None):
     """No gradients, and ``model`` (when not ``None``) in eval mode, put back as it was.
@@ -361,15 +396,8 @@ class Predictions:
         if len(set(indices)) != len(indices):
             raise ValueError(f"Predictions got {len(indices) - len(set(indices))} repeated "
                              f"sample index(es); give each sample once")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
-        if isinstance(predictor, HEVCVT):
-            self.model, predict = predictor, model_probabilities(predictor)
-        elif callable(predictor):
-            self.model, predict = getattr(predictor, "model", None), predictor
-        else:
-            raise ValueError(f"predictor must be an HEVCVT or a callable predict(batch) -> "
-                             f"probabilities, got {predictor!r}")
+        check_batch_size(batch_size)
+        predict, self.model = as_predictor(predictor)
         check_map_frame(self.model, dataset)
         maps, poses, keys = [], [], []
         with inference(self.model):
@@ -441,14 +469,11 @@ def evaluate(predictor, dataset, indices, batch_size: int = 16, thresholds=THRES
     indices = list(indices)
     if not indices:
         raise ValueError("evaluate needs at least one sample")
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+    check_batch_size(batch_size)
     if visible_cells:
         dataset.require_visibility("visible_cells=True")
-    model = predictor if isinstance(predictor, HEVCVT) else getattr(predictor, "model", None)
+    predictor, model = as_predictor(predictor)
     check_map_frame(model, dataset)
-    if isinstance(predictor, HEVCVT):
-        predictor = model_probabilities(predictor)
     meter = IoUMeter(dataset.manifest["classes"], thresholds, class_thresholds)
     seen = IoUMeter(dataset.manifest["classes"], thresholds, class_thresholds) \
         if visible_cells else None
@@ -779,6 +804,7 @@ def count_parameters(config: HEVCVTConfig) -> int:
 
 
 __all__ = ["LOSS_CELLS", "RESUMABLE_CHANGES", "SAMPLERS", "PerceptionTrainConfig", "Predictions",
-           "build_model", "check_map_frame", "collate", "count_parameters", "dataset_geometry",
-           "evaluate", "inference", "load_model", "model_probabilities", "train_perception"]
+           "as_predictor", "build_model", "check_batch_size", "check_map_frame", "collate",
+           "count_parameters", "dataset_geometry", "evaluate", "inference", "load_model",
+           "model_probabilities", "train_perception"]
 
