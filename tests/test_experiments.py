@@ -35,8 +35,9 @@ def test_grids_list_every_cell_once_push_block_first_seed_by_seed(profile):
     grounded = grounded_grid(profile)
     assert experiments.grid("perception", profile)[-len(grounded):] == grounded
     for kind in ("perception", "grounded", "marl"):
-        runs = (grounded if kind == "grounded" else
-                [r for r in experiments.grid(kind, profile) if r not in grounded])
+        runs = (grounded if kind == "grounded" else  # the fair Table 3 is tested apart
+                [r for r in experiments.grid(kind, profile)
+                 if r not in grounded and getattr(r, "row", None) is None])
         if kind == "grounded":  # one id per cell across both perception grids
             every = [r.id for r in experiments.grid("perception", profile)]
             assert len(every) == len(set(every))
@@ -68,7 +69,7 @@ def test_the_grids_hold_the_settings_the_tables_need():
     planar = next(r for r in perception if r.env == "planar_construction")
     assert planar.heldout is not None
     assert planar.dataset.options["color_hues"] != planar.heldout.options["color_hues"]
-    marl = experiments.grid("marl", "book")
+    marl = [r for r in experiments.grid("marl", "book") if r.row is None]
     assert {r.id for r in marl if r.arena == "fixed" and r.env == "push_block"} == {
         f"marl/push_block-fixed/world/seed{k}" for k in range(5)}
     paper = experiments.grid("marl", "paper")
@@ -77,7 +78,8 @@ def test_the_grids_hold_the_settings_the_tables_need():
     # at most a quarter; the grounded grid and the grounded loop counted apart (issue 20's)
     cost = experiments.grid_cost("book")
     assert cost["total_cpu_hours"] - cost["cpu_hours"]["grounded"] \
-        - cost["cpu_hours"]["loop_grounded"] <= 1.25 * experiments.BOOK_BUDGET_CPU_HOURS
+        - cost["cpu_hours"]["loop_grounded"] - cost["cpu_hours"]["marl_fair"] \
+        <= 1.25 * experiments.BOOK_BUDGET_CPU_HOURS
     loop = experiments.grid("loop", "book")
     grounded_loop = [r for r in loop if r.variant == "grounded"]
     assert (cost["runs"]["loop"], cost["runs"]["loop_grounded"]) == (25, 15)
@@ -114,6 +116,78 @@ def test_the_grids_hold_the_settings_the_tables_need():
     assert experiments.training_cost(pc) > experiments.training_cost(pb)  # a larger map
     with pytest.raises(ValueError, match="PerceptionRun or a MarlRun"):
         experiments.training_cost(experiments.grid("loop", "book")[0])
+
+
+@pytest.mark.parametrize("profile", ["ci", "book", "paper"])
+def test_the_fair_table_plays_every_frame_on_one_arena_until_flat_first_row_first(profile):
+    from hevbook.experiments.grid import FAIR_SETTINGS
+
+    fair = experiments.fair_marl_grid(profile)
+    assert fair == [r for r in experiments.grid("marl", profile) if r.row is not None]
+    ids = [r.id for r in fair]
+    assert len(ids) == len(set(ids))
+    rows = [row[0] for row in experiments.FAIR_ROWS[profile]]
+    assert [r.row for r in fair] == sorted((r.row for r in fair), key=rows.index)
+    first = [r for r in fair if r.row == rows[0]]
+    # the first row's three frames, seed by seed, before its ablations
+    assert [(r.seed, r.column) for r in first[:6]] == [
+        (0, "world"), (0, "ego"), (0, "ego_forward"), (1, "world"), (1, "ego"),
+        (1, "ego_forward")]
+    for name, env, preset, arena, options, steps, cap, n_seeds in experiments.FAIR_ROWS[profile]:
+        runs = [r for r in fair if r.row == name]
+        assert {r.frame for r in runs} == set(experiments.FRAMES)
+        plain = [r for r in runs if not r.variant]
+        assert len(plain) == 3 * n_seeds
+        for r in runs:
+            assert r.cap is not None and r.cap >= r.steps and r.settings == FAIR_SETTINGS[profile]
+            assert dict(r.settings)["lr_final"] > 0  # a floor: the tail after the steps learns
+            o = r.env_options()
+            assert o.get("rotate_arena") is (False if arena == "fixed" else None)
+            if env == "dungeon_escape":  # the has-key signal in a channel of its own
+                assert o["key_signal"] == "channel"
+            if r.variant:
+                frame, extra = experiments.ABLATIONS[r.variant]
+                assert r.frame == frame and set(dict(extra).items()) <= set(o.items())
+        if profile != "ci" and arena != "rotated":
+            assert n_seeds == 5
+    ablated = {r.variant for r in fair if r.variant}
+    if any(row == experiments.ABLATION_ROW for row in rows):
+        assert ablated == set(experiments.ABLATIONS)
+    assert not any(r.team.row for r in experiments.grid("loop", profile))
+    if profile == "book":
+        cost = experiments.grid_cost("book")
+        assert cost["runs"]["marl_fair"] == len(fair)
+        assert cost["cpu_hours"]["marl_fair"] == pytest.approx(
+            sum(map(experiments.training_cost, fair)) / 3600)
+        # issue 21's budget holds at the nominal steps; the caps bound it from above
+        assert cost["cpu_hours"]["marl_fair"] <= experiments.FAIR_BUDGET_CPU_HOURS
+        assert cost["marl_fair_at_cap_cpu_hours"] >= cost["cpu_hours"]["marl_fair"]
+    with pytest.raises(ValueError, match="cap 10 is below its 100 steps"):
+        dataclasses.replace(fair[0], steps=100, cap=10)
+
+
+def test_a_fair_run_trains_until_flat_or_its_cap_and_reports_its_speed(tmp_path):
+    work, results = str(tmp_path / "work"), str(tmp_path / "results")
+    run_id = "marl/push_block-coop-fixed/world-turn/seed0"
+    run = experiments.find_run("marl", "ci", run_id)
+    stored = experiments.execute("marl", "ci", run_id, work, results)
+    assert stored["run"]["row"] == "push_block-coop-fixed" and stored["run"]["cap"] == run.cap
+    assert run.steps <= stored["train"]["agent_steps"] <= run.cap + 2048
+    conv = stored["train"]["convergence"]
+    assert stored["train"]["capped"] is (not conv["converged"])
+    assert set(stored["train"]["steps_to_success"]) == {"0.5", "0.8"}
+    with open(os.path.join(work, run_id, "convergence.json")) as f:
+        assert json.load(f)["tolerance"] == 0.02
+    # the first grid's results keep their form: no fair fields where they keep their defaults
+    first = experiments.find_run("marl", "ci", "marl/push_block/world/seed0")
+    assert set(first.to_dict()) == {f.name for f in dataclasses.fields(first)} - {
+        "row", "variant", "options", "cap"} | {"id"}
+    table = tables.marl_table(tables.load_results(results, "marl"))
+    assert table["rows"] == {} and table["fair"]["runs"] == 1
+    cell = table["fair"]["rows"]["push_block-coop-fixed"]["cells"]["world-turn"]
+    assert cell["capped"] == ([0] if stored["train"]["capped"] else [])
+    assert cell["steps_to_success"]["0.5"]["of"] == 1
+    assert "| push_block-coop-fixed | world-turn |" in tables.marl_markdown(table)
 
 
 @pytest.mark.parametrize("profile", ["ci", "book", "paper"])

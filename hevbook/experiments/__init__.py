@@ -1,14 +1,16 @@
 """Experiments: the (env x frame x seed) grids behind the paper's two tables and the closed
 loop, their runner and their summaries (``hevbook experiment perception|marl|loop``)."""
 
-from .grid import (BOOK_BUDGET_CPU_HOURS, FRAMES, GROUNDED_BUDGET_CPU_HOURS, GROUNDED_EVERY_SEED,
+from .grid import (ABLATION_ROW, ABLATIONS, BOOK_BUDGET_CPU_HOURS, FAIR_BUDGET_CPU_HOURS,
+                   FAIR_ROWS, FRAMES, GROUNDED_BUDGET_CPU_HOURS, GROUNDED_EVERY_SEED,
                    DatasetSpec, LoopRun, MarlRun, PerceptionRun, datasets, find_run, grid,
-                   grid_cost, loop_grid, marl_grid, perception_grid, scoring_cost, training_cost)
+                   fair_marl_grid, grid_cost, loop_grid, marl_grid, perception_grid, scoring_cost, training_cost)
 from .runner import (default_results_dir, default_work_dir, ensure_dataset, execute,
                      read_result, run_command, run_grid)
 from .tables import load_results, loop_table, marl_table, perception_table
 
-__all__ = ["BOOK_BUDGET_CPU_HOURS", "FRAMES", "GROUNDED_BUDGET_CPU_HOURS", "GROUNDED_EVERY_SEED",
+__all__ = ["ABLATION_ROW", "ABLATIONS", "BOOK_BUDGET_CPU_HOURS", "FAIR_BUDGET_CPU_HOURS",
+           "FAIR_ROWS", "fair_marl_grid", "FRAMES", "GROUNDED_BUDGET_CPU_HOURS", "GROUNDED_EVERY_SEED",
            "DatasetSpec", "LoopRun", "loop_grid", "loop_table",
            "MarlRun", "PerceptionRun", "datasets", "find_run", "grid", "grid_cost",
            "scoring_cost", "training_cost", "marl_grid", "perception_grid", "default_results_dir",

@@ -211,6 +211,20 @@ class MarlRun:
         eval_episodes: evaluation episodes (seeds from ``hevbook.marl.evaluate.EVAL_SEED``).
         settings: :class:`~hevbook.marl.poca.POCAConfig` fields that differ from the stock
             values, as ``(name, value)`` pairs (:data:`MARL_SETTINGS`).
+        row: the Table 3 row the run belongs to, by name (the fair table's rows,
+            :data:`FAIR_ROWS`); ``None``: the first grid's, named by the env (``-fixed`` for a
+            fixed arena).
+        variant: an ablation of the frame's cell (:data:`ABLATIONS`: ``"half"``, ``"turn"``,
+            ``"compass"``), shown after the frame in the id; ``""``: the frame itself.
+        options: env options beside the preset and the arena, as ``(name, value)`` pairs
+            (the has-key channel, an ego extent, a controller).
+        cap: with a cap, the run trains on past ``steps`` until its training success is flat
+            by :class:`~hevbook.marl.convergence.ConvergenceRule` (its defaults), or until
+            ``cap`` agent steps (:func:`~hevbook.marl.poca.train_poca`); ``None``: it stops at
+            ``steps``.
+
+    Raises:
+        ValueError: a cap below ``steps``.
     """
 
     profile: str
@@ -222,24 +236,54 @@ class MarlRun:
     arena: str = "rotated"
     eval_episodes: int = 100
     settings: tuple = ()
+    row: str | None = None
+    variant: str = ""
+    options: tuple = ()
+    cap: int | None = None
     kind: str = field(default="marl", init=False)
+
+    def __post_init__(self):
+        if self.cap is not None and self.cap < self.steps:
+            raise ValueError(f"{self.id}: cap {self.cap} is below its {self.steps} steps; "
+                             f"allowed: None or at least the steps")
 
     @property
     def cell(self) -> str:
-        """The env, with ``-fixed`` for a fixed arena (the row of Table 3)."""
+        """The row of Table 3: its name, else the env with ``-fixed`` for a fixed arena."""
+        if self.row is not None:
+            return self.row
         return self.env + ("-fixed" if self.arena == "fixed" else "")
 
     @property
+    def column(self) -> str:
+        """The row's column the run counts in: the frame, with the ablation after a dash."""
+        return self.frame + (f"-{self.variant}" if self.variant else "")
+
+    @property
     def id(self) -> str:
-        return f"marl/{self.cell}/{self.frame}/seed{self.seed}"
+        return f"marl/{self.cell}/{self.column}/seed{self.seed}"
 
     def env_options(self) -> dict:
-        """The env options beside the preset: ``rotate_arena=False`` for a fixed arena."""
-        return {"rotate_arena": False} if self.arena == "fixed" else {}
+        """The env options beside the preset: ``rotate_arena=False`` for a fixed arena, then
+        the run's ``options``."""
+        return {**({"rotate_arena": False} if self.arena == "fixed" else {}),
+                **dict(self.options)}
+
+    def fields(self) -> dict:
+        """The run's fields as plain data, leaving out ``row``, ``variant``, ``options`` and
+        ``cap`` where they keep their defaults (so the first grid's results still match)."""
+        values = asdict(self)
+        for name in _FAIR_FIELDS:
+            if values[name] == getattr(MarlRun, name):
+                del values[name]
+        return values
 
     def to_dict(self) -> dict:
         """The run as plain data (what its result file records), with its ``id``."""
-        return dict(asdict(self), id=self.id)
+        return dict(self.fields(), id=self.id)
+
+
+_FAIR_FIELDS = ("row", "variant", "options", "cap")
 
 
 @dataclass(frozen=True)
@@ -296,7 +340,8 @@ class LoopRun:
 
     def to_dict(self) -> dict:
         """The run as plain data (what its result file records), with its ``id``."""
-        return dict(asdict(self), perception=self.perception.fields(), id=self.id)
+        return dict(asdict(self), team=self.team.fields(), perception=self.perception.fields(),
+                    id=self.id)
 
 
 # -- the grids ----------------------------------------------------------------------------------
@@ -353,6 +398,15 @@ MARL_TASKS = {
 #: the same compute: on Push Block ``tiny`` (world frame, seed 0) it reached a success rate of
 #: 0.35 after 280 k agent steps where the stock minibatch reached 0.17.
 MARL_SETTINGS = {"ci": (("minibatch", 256),), "book": (("minibatch", 256),), "paper": ()}
+
+#: per profile: the fair Table 3's MA-POCA settings (:func:`fair_marl_grid`): the first
+#: grid's, and a learning-rate floor of a tenth of the initial rate (``lr_final``), so that a
+#: run trained past its nominal steps until flat keeps learning at a constant rate.
+FAIR_SETTINGS = {p: settings + (("lr_final", 3e-5),) for p, settings in MARL_SETTINGS.items()}
+#: the fair Table 3's nominal agent steps and caps per env, book profile (:data:`FAIR_ROWS`).
+FAIR_STEPS = {"push_block": 2_000_000, "dungeon_escape": 800_000, "planar_construction": 1_000_000}
+FAIR_CAPS = {"push_block": 4_000_000, "dungeon_escape": 2_000_000,
+             "planar_construction": 2_000_000}
 
 #: first episode seed of each dataset (far from the chapters' seeds and from each other). A
 #: short-episode training set starts where the dataset of its row in the first grid did (Push
@@ -599,6 +653,81 @@ def marl_grid(profile: str) -> list[MarlRun]:
             for frame, arena in cells:
                 runs.append(MarlRun(profile, env, frame, seed, steps, preset, arena,
                                     s["eval_episodes"], MARL_SETTINGS[profile]))
+    return runs + fair_marl_grid(profile)
+
+
+#: the fair Table 3's rows (issue 21), per profile: ``(name, env, preset, arena, options,
+#: steps, cap, seeds)``. Every frame of a row plays on the same arena; each run trains for
+#: ``steps`` agent steps, then on at its schedule's final values until its training success is
+#: flat (:class:`~hevbook.marl.convergence.ConvergenceRule`) or ``cap``. ``seeds`` is how many of
+#: the profile's MARL seeds the row gets. The primary rows are in the paper's setting (the arena
+#: fixed; Planar Construction's stadium has nothing to rotate), with Dungeon Escape's has-key
+#: signal in a channel of its own in every frame (``key_signal="channel"``) and Planar
+#: Construction on ``few_pucks``, whose episodes trained teams can finish. The rotated rows are
+#: the robustness check.
+FAIR_ROWS = {
+    "ci": (("push_block-coop-fixed", "push_block", "coop", "fixed", (), 2_048, 4_096, 2),
+           ("dungeon_escape-fixed", "dungeon_escape", "slow_dragon", "fixed",
+            (("key_signal", "channel"),), 2_048, 4_096, 1)),
+    "book": (("push_block-coop-fixed", "push_block", "coop", "fixed", (),
+              FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 5),
+             ("dungeon_escape-fixed", "dungeon_escape", "book", "fixed",
+              (("key_signal", "channel"),), FAIR_STEPS["dungeon_escape"],
+              FAIR_CAPS["dungeon_escape"], 5),
+             ("planar_construction-few_pucks", "planar_construction", "few_pucks", "none", (),
+              FAIR_STEPS["planar_construction"], FAIR_CAPS["planar_construction"], 5),
+             ("push_block-coop-rotated", "push_block", "coop", "rotated", (),
+              FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 2),
+             ("dungeon_escape-rotated", "dungeon_escape", "book", "rotated",
+              (("key_signal", "channel"),), FAIR_STEPS["dungeon_escape"],
+              FAIR_CAPS["dungeon_escape"], 2)),
+    "paper": (("push_block-fixed", "push_block", None, "fixed", (), 15_000_000, 30_000_000, 5),
+              ("dungeon_escape-fixed", "dungeon_escape", None, "fixed",
+               (("key_signal", "channel"),), 20_000_000, 40_000_000, 5),
+              ("planar_construction", "planar_construction", None, "none", (), 20_000_000,
+               40_000_000, 5)),
+}
+#: the ablations of the fair table's first row (:data:`ABLATION_ROW`): name -> (frame, env
+#: options). ``half``: the ego grid's extent halved (``ego_extent=0.5``, the cells outside
+#: blanked), so that the ego frame sees less than the world frame (the information claim);
+#: ``turn``: world-frame grids with the ego frame's turning controller (and heading markers,
+#: which that controller needs in a frame that does not turn with the agent); ``compass``:
+#: ego grids with the world frame's compass controller. The last two measure perception and
+#: control apart.
+ABLATIONS = {"half": ("ego", (("ego_extent", 0.5),)),
+             "turn": ("world", (("controller", "turn"), ("heading_marker", True))),
+             "compass": ("ego", (("controller", "compass"),))}
+#: the row whose cells the ablations vary
+ABLATION_ROW = "push_block-coop-fixed"
+
+
+def fair_marl_grid(profile: str) -> list[MarlRun]:
+    """The fair Table 3's runs (:data:`FAIR_ROWS`, :data:`ABLATIONS`), in the order whose first
+    part answers the question: the first row's three frames seed by seed, then its ablations,
+    then the other rows, each seed by seed. They train with :data:`FAIR_SETTINGS` (a
+    learning-rate floor, so that the tail after the nominal steps still learns).
+
+    Args:
+        profile: ``"ci"``, ``"book"`` or ``"paper"``.
+
+    Returns:
+        A list of :class:`MarlRun`, each with its ``row`` and ``cap``.
+    """
+    _check_profile(profile)
+    s = _SCALE[profile]
+    runs = []
+    for name, env, preset, arena, options, steps, cap, n_seeds in FAIR_ROWS[profile]:
+        columns = [(frame, "", ()) for frame in FRAMES]
+        if name == ABLATION_ROW:
+            columns += [(frame, variant, extra) for variant, (frame, extra) in ABLATIONS.items()]
+        seeds = s["marl_seeds"][:n_seeds]
+        cells = [(seed, c) for seed in seeds for c in columns[:len(FRAMES)]]
+        cells += [(seed, c) for c in columns[len(FRAMES):] for seed in seeds]
+        for seed, (frame, variant, extra) in cells:
+            runs.append(MarlRun(profile, env, frame, seed, steps, preset, arena,
+                                s["eval_episodes"], FAIR_SETTINGS[profile], row=name,
+                                variant=variant, options=tuple(options) + tuple(extra),
+                                cap=cap))
     return runs
 
 
@@ -665,7 +794,7 @@ def loop_grid(profile: str) -> list[LoopRun]:
                                            {**options, "rotate_arena": False}, fixed=True)
         fixed = []
         for team in marl_grid(profile):
-            if team.env != env or team.frame != "world":
+            if team.env != env or team.frame != "world" or team.row is not None:
                 continue
             if team.arena != "fixed":
                 runs += [LoopRun(profile, team, model, s["loop_episodes"]),
@@ -833,6 +962,8 @@ def scoring_cost(run: PerceptionRun) -> float:
 BOOK_BUDGET_CPU_HOURS = 20.0
 #: the CPU-hours issue 20 allows the grounded grid's new runs (training and recording).
 GROUNDED_BUDGET_CPU_HOURS = 25.0
+#: the CPU-hours issue 21 allows the fair Table 3's runs (:func:`fair_marl_grid`).
+FAIR_BUDGET_CPU_HOURS = 25.0
 
 
 def grid_cost(profile: str) -> dict:
@@ -849,12 +980,16 @@ def grid_cost(profile: str) -> dict:
         scoring and its datasets' recording), ``loop`` (the closed loop on the paper variant's
         maps: its models and its play), ``loop_grounded`` (the same teams on the grounded
         models' maps: those models, their scoring and recordings, and the play; counted apart,
-        as ``grounded`` is, being issue 20's), ``marl`` and ``datasets`` (every other
-        recording). ``runs`` also counts ``loop`` and ``loop_grounded`` runs.
+        as ``grounded`` is, being issue 20's), ``marl`` (the first Table 3), ``marl_fair``
+        (:func:`fair_marl_grid` at its nominal steps; issue 21's) and ``datasets`` (every
+        other recording). ``runs`` also counts ``loop``, ``loop_grounded`` and ``marl_fair``
+        runs (``marl`` counts both MARL grids). ``marl_fair_at_cap_cpu_hours`` is the fair
+        grid's cost if every run went to its cap: the bound on it.
     """
     grounded = grounded_grid(profile)
     perception = perception_grid(profile)[:-len(grounded) or None]
-    marl = marl_grid(profile)
+    fair = fair_marl_grid(profile)
+    marl = [r for r in marl_grid(profile) if r.row is None]
     loops = loop_grid(profile)
     loop_parts = {}
     for part, variant in (("loop", "paper"), ("loop_grounded", "grounded")):
@@ -885,11 +1020,14 @@ def grid_cost(profile: str) -> dict:
              "loop_grounded": (loop_parts["loop_grounded"][2] + recording(
                  [d for m in grounded_models for d in (m.dataset, m.report)])) / 3600,
              "marl": sum(map(training_cost, marl)) / 3600,
+             "marl_fair": sum(map(training_cost, fair)) / 3600,
              "datasets": record / 3600}
+    at_cap = sum(training_cost(dataclasses.replace(r, steps=r.cap)) for r in fair) / 3600
     return {"runs": {"perception": len(perception) + len(grounded), "grounded": len(grounded),
-                     "marl": len(marl), "loop": len(loops),
+                     "marl": len(marl) + len(fair), "marl_fair": len(fair), "loop": len(loops),
                      "loop_grounded": len(loop_parts["loop_grounded"][0])},
-            "cpu_hours": hours, "total_cpu_hours": sum(hours.values())}
+            "cpu_hours": hours, "total_cpu_hours": sum(hours.values()),
+            "marl_fair_at_cap_cpu_hours": at_cap}
 
 
 def _episode_limit(env: str, preset: str | None) -> int:

@@ -500,6 +500,7 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
         The stored result; with ``need_team`` and a team trained again, the fresh evaluation
         instead, with ``retrained: True``.
     """
+    from ..marl.convergence import ConvergenceRule
     from ..marl.poca import CHECKPOINT, POCAConfig, train_poca
 
     _started_commit()
@@ -526,8 +527,9 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
             import shutil  # a run that stopped before its first checkpoint: start it again
 
             shutil.rmtree(out)
+        rule = ConvergenceRule() if run.cap is not None else None
         row = train_poca(config, run.steps, out, resume=resume, progress=progress,
-                         checkpoint_every=10)
+                         checkpoint_every=10, convergence=rule, max_agent_steps=run.cap)
         if row.get("agent_steps", 0) < run.steps:
             raise RuntimeError(f"{run.id}: training stopped at {row.get('agent_steps')} "
                                f"agent steps")
@@ -547,9 +549,21 @@ def _team_complete(out: str, steps: int) -> bool:
     return len(done) > 0 and int(done[-1]) >= steps
 
 
+#: the training success rates whose first crossing a trained-until-flat run records (the
+#: learning speed, reported apart from the trained team's figures)
+SPEED_THRESHOLDS = (0.5, 0.8)
+
+
+def _log_rows(log: dict) -> list[dict]:
+    """A run's log columns as rows of ``agent_steps`` and ``success``."""
+    return [{"agent_steps": float(a), "success": float(s)}
+            for a, s in zip(log.get("agent_steps", ()), log.get("success", ()))]
+
+
 def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
     import hevbook
 
+    from ..marl.convergence import ConvergenceRule, steps_to_success
     from ..marl.evaluate import EVAL_SEED, evaluate_policy_factory, load_team
     from ..marl.plots import read_log
 
@@ -562,10 +576,16 @@ def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
     train_seconds = float(log["wall_s"][-1]) if "wall_s" in log else None
     episodes = {k: [v.item() if hasattr(v, "item") else v for v in vals]
                 for k, vals in evaluation["episodes"].items()}
+    train = {"agent_steps": int(row["agent_steps"]), "seconds": train_seconds,
+             "threads": threads, "curve": _curve(log)}
+    if run.cap is not None:  # trained until flat: whether it got there, and how fast it learnt
+        rows = _log_rows(log)
+        train["convergence"] = _plain(ConvergenceRule().check(rows))
+        train["capped"] = not train["convergence"]["converged"]
+        train["steps_to_success"] = {f"{t:g}": steps_to_success(rows, t)
+                                     for t in SPEED_THRESHOLDS}
     result = dict(_header(run, command), limit=env.max_steps, summary=evaluation["summary"],
-                  episodes=episodes, eval_seed=EVAL_SEED,
-                  train={"agent_steps": int(row["agent_steps"]), "seconds": train_seconds,
-                         "threads": threads, "curve": _curve(log)},
+                  episodes=episodes, eval_seed=EVAL_SEED, train=train,
                   eval_seconds=eval_seconds)
     if not write:
         return _plain(dict(result, retrained=True))

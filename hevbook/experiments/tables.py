@@ -455,33 +455,58 @@ def marl_table(results: list[dict]) -> dict:
     """Table 3 from MARL results: per env (and arena) and frame, success rate, episode length
     (timeouts at the limit) and objects delivered an episode across seeds, the paper-style
     mean +- sd over the successful episodes of all seeds, the probability that world-centric
-    teams finish sooner, verdicts.
+    teams finish sooner, verdicts; the fair table's rows (runs with a ``row``,
+    :func:`~hevbook.experiments.grid.fair_marl_grid`) apart, under ``"fair"``, with their
+    ablation columns, convergence and learning speed.
 
     Args:
         results: MARL results (:func:`load_results`).
 
     Returns:
         ``{"rows": {cell: {"env", "preset", "cells": {frame: ...}, "verdict", ...}},
-        "claim": verdict, "runs": n}``.
+        "claim": verdict, "runs": n, "fair": {"rows": {...}, "claim": verdict over the
+        primary rows (the arena fixed), "robustness": verdict over the rotated rows}}``. A fair
+        row's cells (``frame`` or ``frame-ablation``) also give ``capped`` (the seeds whose run
+        reached its cap before its training success went flat), ``agent_steps`` and
+        ``steps_to_success`` (per threshold: the seeds that reached it and an interval of their
+        agent steps).
     """
+    first = [r for r in results if r["run"].get("row") is None]
+    fair = [r for r in results if r["run"].get("row") is not None]
+    rows = _marl_rows(first)
+    fair_rows = _marl_rows(fair)
+    claim = [r["verdict"] for r in rows.values() if r["verdict"] is not None]
+    primary = [r["verdict"] for r in fair_rows.values()
+               if r["verdict"] is not None and r["arena"] != "rotated"]
+    robust = [r["verdict"] for r in fair_rows.values()
+              if r["verdict"] is not None and r["arena"] == "rotated"]
+    return {"rows": rows, "claim": _overall(claim), "runs": len(results),
+            "fair": {"rows": fair_rows, "claim": _overall(primary),
+                     "robustness": _overall(robust), "runs": len(fair)}}
+
+
+def _marl_rows(results: list[dict]) -> dict:
+    """The rows of :func:`marl_table` from some of its results."""
     rows: dict[str, dict] = {}
     for r in results:
         run = r["run"]
-        cell_name = run["env"] + ("-fixed" if run["arena"] == "fixed" else "")
+        cell_name = run.get("row") or run["env"] + ("-fixed" if run["arena"] == "fixed" else "")
         row = rows.setdefault(cell_name, {"env": run["env"], "preset": run["preset"],
                                           "arena": run["arena"], "limit": r["limit"],
-                                          "steps": run["steps"], "_runs": {}})
-        row["_runs"].setdefault(run["frame"], []).append(r)
+                                          "steps": run["steps"], "cap": run.get("cap"),
+                                          "_runs": {}})
+        column = run["frame"] + (f"-{run['variant']}" if run.get("variant") else "")
+        row["_runs"].setdefault(column, []).append(r)
     for name, row in rows.items():
         cells = {}
-        for frame in FRAMES:
-            runs = row["_runs"].get(frame, [])
-            if not runs:
-                continue
+        columns = [f for f in FRAMES if f in row["_runs"]] + [
+            c for c in row["_runs"] if c not in FRAMES]
+        for column in columns:
+            runs = row["_runs"][column]
             lengths = [length for r in runs
                        for length, ok in zip(r["episodes"]["length"], r["episodes"]["success"])
                        if ok]
-            cells[frame] = {
+            cells[column] = {
                 "seeds": sorted(r["run"]["seed"] for r in runs),
                 "success": interval([r["summary"]["success_rate"] for r in runs]),
                 "length": interval([r["summary"]["length_mean"] for r in runs]),
@@ -498,20 +523,35 @@ def marl_table(results: list[dict]) -> dict:
                                 "of": sum(len(r["episodes"]["length"]) for r in runs)},
                 "train_minutes": float(np.mean([r["train"]["seconds"] or 0 for r in runs]) / 60),
             }
+            if row["cap"] is not None:
+                cells[column].update(_convergence_cell(runs))
         del row["_runs"]
         row["cells"] = cells
-        length = {f: c["length"] for f, c in cells.items()}
+        length = {f: c["length"] for f, c in cells.items() if f in FRAMES}
         others = [length.get(f) for f in FRAMES if f != "world"]
+        compared = "world" in length and len(length) > 1
         row["verdict"] = (compare(length.get("world"), others, higher_is_better=False)
-                          if row["arena"] != "fixed" else None)
+                          if compared else None)
         row["why"] = (explain(length.get("world"), {f: length.get(f) for f in FRAMES
                                                     if f != "world"}, False)
-                      if row["arena"] != "fixed" else None)
+                      if compared else None)
         row["p_world_better"] = {f: _p_improvement(length.get("world"), length.get(f), False)
                                  for f in FRAMES if f != "world"}
         row["paper"] = PAPER_TABLE3.get(row["env"])
-    claim = [r["verdict"] for r in rows.values() if r["verdict"] is not None]
-    return {"rows": rows, "claim": _overall(claim), "runs": len(results)}
+    return rows
+
+
+def _convergence_cell(runs: list[dict]) -> dict:
+    """A trained-until-flat cell's convergence and learning speed (:func:`marl_table`)."""
+    speed = {}
+    for threshold in runs[0]["train"]["steps_to_success"]:
+        reached = [r["train"]["steps_to_success"][threshold] for r in runs
+                   if r["train"]["steps_to_success"][threshold] is not None]
+        speed[threshold] = {"reached": len(reached), "of": len(runs),
+                            "agent_steps": interval(reached) if reached else None}
+    return {"capped": sorted(r["run"]["seed"] for r in runs if r["train"]["capped"]),
+            "agent_steps": interval([r["train"]["agent_steps"] for r in runs]),
+            "steps_to_success": speed}
 
 
 def loop_table(results: list[dict]) -> dict:
@@ -697,29 +737,60 @@ def perception_markdown(table: dict, per_class: bool = True) -> str:
 
 def marl_markdown(table: dict) -> str:
     """Table 3 as Markdown: success, episode length and objects delivered per frame beside the
-    paper.
+    paper; then the fair table (:func:`marl_table`'s ``"fair"``) with each cell's convergence
+    and learning speed.
 
     Args:
         table: from :func:`marl_table`.
     """
+    lines = _marl_rows_markdown(table["rows"])
+    lines += ["", f"Claim (world-centric teams finish sooner): **{table['claim']}**.", ""]
+    lines += _marl_verdicts(table["rows"])
+    fair = table.get("fair") or {}
+    if fair.get("rows"):
+        lines += ["", "Fair Table 3 (every frame on the same arena, teams trained until their "
+                  "training success is flat or their cap):", ""]
+        lines += _marl_rows_markdown(fair["rows"])
+        lines += ["", "| row | column | seeds capped | agent steps trained | agent steps to "
+                  "training success 0.5 (seeds that got there) | to 0.8 |", "|---" * 6 + "|"]
+        for name, row in fair["rows"].items():
+            for column, cell in row["cells"].items():
+                speed = [f"{_fmt(s['agent_steps'], 1e-3, 0)} k ({s['reached']}/{s['of']})"
+                         if s["agent_steps"] else f"- (0/{s['of']})"
+                         for s in cell["steps_to_success"].values()]
+                capped = ", ".join(map(str, cell["capped"])) or "none"
+                lines.append(f"| {name} | {column} | {capped} | "
+                             f"{_fmt(cell['agent_steps'], 1e-3, 0)} k | " + " | ".join(speed)
+                             + " |")
+        lines += ["", f"Claim on the primary rows (arena fixed): **{fair['claim']}**; on the "
+                  f"rotated rows: **{fair['robustness']}**.", ""]
+        lines += _marl_verdicts(fair["rows"])
+    return "\n".join(lines) + "\n"
+
+
+def _marl_rows_markdown(rows: dict) -> list[str]:
     lines = ["| env (preset, arena) | frame | success | length, decisions (timeouts at the "
              "limit) | delivered an episode | paper-style mean +- sd, in the paper's unit | "
              "paper (full task) | P(world shorter) |", "|---" * 8 + "|"]
-    for name, row in table["rows"].items():
+    for name, row in rows.items():
         for frame, cell in row["cells"].items():
             ps = cell["paper_style"]
             style = (f"{ps['paper_unit_mean']:.1f} +- {ps['paper_unit_sd']:.1f} "
                      f"({ps['episodes']}/{ps['of']})"
                      if ps["mean"] is not None else f"- (0/{ps['of']})")
             paper = (f"{row['paper'][frame][0]:.1f} +- {row['paper'][frame][1]:.1f}"
-                     if row["paper"] else "-")
+                     if row["paper"] and frame in row["paper"] else "-")
             p = row["p_world_better"].get(frame)
             lines.append(f"| {row['env']} ({row['preset']}, {row['arena']}) | {frame} | "
                          f"{_fmt(cell['success'], 1, 2)} | {_fmt(cell['length'])} | "
                          f"{_fmt(cell['delivered'], 1, 2)} | {style} | "
                          f"{paper} | {'-' if p is None else f'{p:.2f}'} |")
-    lines += ["", f"Claim (world-centric teams finish sooner): **{table['claim']}**.", ""]
-    for name, row in table["rows"].items():
+    return lines
+
+
+def _marl_verdicts(rows: dict) -> list[str]:
+    lines = []
+    for name, row in rows.items():
         if row["verdict"] is None:
             continue
         if no_team_learned(row):
@@ -728,7 +799,7 @@ def marl_markdown(table: dict) -> str:
                          "team finished an evaluation episode)")
         else:
             lines.append(f"* {name}: **{row['verdict']}** ({row['why']})")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def write_summary(results_dir: str, kind: str) -> dict:
