@@ -91,7 +91,7 @@ def test_the_grids_hold_the_settings_the_tables_need():
     assert samples == 3 * (2000 + 400) * 10
     pb, pc = (next(r for r in perception if r.env == e and r.steps == 3000)
               for e in ("push_block", "planar_construction"))
-    measured = importlib.import_module("hevbook.experiments.grid")._COST
+    measured = importlib.import_module("hevbook.experiments.cost")._COST
     visible_sample_s = measured["visibility_record_factor"] * measured["record_sample_s"]
     assert cost["cpu_hours"]["loop_grounded"] == pytest.approx((
         sum(experiments.training_cost(m) + experiments.scoring_cost(m) for m in models.values())
