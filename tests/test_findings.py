@@ -149,3 +149,45 @@ def test_table3_for_the_page_says_no_team_learned_where_all_timed_out():
         if name in timed_out:
             assert f"* {name}: **no team learned the task**" in page
             assert f"* {name}: **inconclusive**" not in page
+
+
+def _fair_result(frame, seed, lengths, variant="", arena="fixed", capped=False, reached=True):
+    return {"limit": 150, "run": {"env": "push_block", "frame": frame, "seed": seed,
+                                  "preset": "coop", "arena": arena, "steps": 1000,
+                                  "row": f"push_block-coop-{arena}", "variant": variant,
+                                  "cap": 4000},
+            "summary": {"success_rate": 1.0, "length_mean": sum(lengths) / len(lengths),
+                        "delivered": 2.0},
+            "episodes": {"length": lengths, "success": [True] * len(lengths)},
+            "train": {"seconds": 30.0, "agent_steps": 4000 if capped else 2000,
+                      "capped": capped,
+                      "steps_to_success": {"0.5": 1500 + 100 * seed if reached else None,
+                                           "0.8": None}}}
+
+
+def test_the_fair_table_is_told_apart_with_its_speed_caps_and_ablations():
+    from hevbook.experiments import tables
+
+    results = []
+    for seed in range(5):
+        results += [_fair_result("world", seed, [40 + seed, 42]),
+                    _fair_result("ego", seed, [60 + seed, 62], capped=seed == 3),
+                    _fair_result("ego_forward", seed, [61, 63 + seed], reached=seed < 2),
+                    _fair_result("ego", seed, [90 + seed, 92], variant="half"),
+                    _fair_result("world", seed, [41 + seed, 42], variant="turn")]
+    table = tables.marl_table(results)
+    assert table["rows"] == {} and table["claim"] == "inconclusive"  # no first-grid runs
+    told = findings.fair_marl_findings(table)
+    assert told["verdict"] == "reproduced" and told["robustness"] == "inconclusive"
+    assert told["headline"].startswith("reproduced: world-centric teams finish sooner in 1 of "
+                                       "the 1 primary rows")
+    assert told["capped"] == [("push_block-coop-fixed", "ego", [3])]
+    assert any("seeds 3" in f or "seed 3" in f for f in told["found"])
+    (speed,) = told["speed"]
+    assert "ego-forward" in speed and "(2 of 5 seeds)" in speed
+    half, turn = told["ablations"]
+    assert "half the extent finish later than ego-centric" in half
+    assert "turning controller are not told apart from world-centric" in turn
+    # before any fair run: nothing to tell, and no error
+    empty = findings.fair_marl_findings({"rows": {}, "claim": "inconclusive", "runs": 0})
+    assert empty["found"] == [] and empty["verdict"] == "inconclusive"

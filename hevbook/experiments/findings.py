@@ -155,27 +155,22 @@ def perception_findings(table: dict) -> dict:
                         f"{len(table['rows'])} datasets"}
 
 
-def marl_findings(table: dict) -> dict:
-    """Table 3 in sentences: the paper's claim, and what the finished runs say of it.
+def _row_title(row: dict) -> str:
+    # the first Table 3 rotated every arena but Push Block's fixed row; the fair one says it
+    shown = row["env"] == "push_block" or (row.get("cap") is not None and row["arena"] != "none")
+    where = f", arena {row['arena']}" if shown else ""
+    return f"{ENV_TITLES.get(row['env'], row['env'])} (preset `{row['preset']}`{where})"
 
-    A row where no team finished an episode is told as such (:func:`no_team_learned`), not as
-    an inconclusive comparison; a row trained only in the world frame (Push Block with the arena
-    fixed) is compared with the world-frame teams of the rotated arena.
 
-    Args:
-        table: from :func:`~hevbook.experiments.tables.marl_table` (or ``table3.json``).
-
-    Returns:
-        ``{"verdict", "paper", "found": [sentence, ...], "headline", "unlearned": [row name],
-        "arena": {"fixed", "rotated"} or None}``.
-    """
+def _frame_sentences(rows: dict) -> tuple[list[str], list[str], list[str]]:
+    """Each compared row of a Table 3 in a sentence: ``(sentences, unlearned rows, rows where
+    world-centric teams finish sooner)``; the frames' own columns only, not the ablations."""
     found, unlearned, better_rows = [], [], []
-    for name, row in table["rows"].items():
+    for name, row in rows.items():
         if row["verdict"] is None:
             continue
-        where = f", arena {row['arena']}" if row["env"] == "push_block" else ""
-        title = f"{ENV_TITLES.get(row['env'], row['env'])} (preset `{row['preset']}`{where})"
-        lengths = {f: c["length"] for f, c in row["cells"].items()}
+        title = _row_title(row)
+        lengths = {f: c["length"] for f, c in row["cells"].items() if f in FRAMES}
         if no_team_learned(row):
             unlearned.append(name)
             found.append(f"On {title}, no team learned the task at this budget "
@@ -198,6 +193,24 @@ def marl_findings(table: dict) -> dict:
                          f"whole intervals apart ({text} decisions an episode).")
         else:
             found.append(f"On {title}, the intervals overlap ({text} decisions).")
+    return found, unlearned, better_rows
+
+
+def marl_findings(table: dict) -> dict:
+    """Table 3 in sentences: the paper's claim, and what the finished runs say of it.
+
+    A row where no team finished an episode is told as such (:func:`no_team_learned`), not as
+    an inconclusive comparison; a row trained only in the world frame (Push Block with the arena
+    fixed) is compared with the world-frame teams of the rotated arena.
+
+    Args:
+        table: from :func:`~hevbook.experiments.tables.marl_table` (or ``table3.json``).
+
+    Returns:
+        ``{"verdict", "paper", "found": [sentence, ...], "headline", "unlearned": [row name],
+        "arena": {"fixed", "rotated"} or None}``.
+    """
+    found, unlearned, better_rows = _frame_sentences(table["rows"])
     arena = None
     fixed, rotated = table["rows"].get("push_block-fixed"), table["rows"].get("push_block")
     if fixed and rotated and "world" in fixed["cells"] and "world" in rotated["cells"]:
@@ -219,6 +232,78 @@ def marl_findings(table: dict) -> dict:
                      "timeouts left out)",
             "found": found, "unlearned": unlearned, "arena": arena,
             "headline": headline}
+
+
+#: the ablations of the fair Table 3 in prose: column -> (what it is, the column it varies)
+ABLATION_TITLES = {"ego-half": ("ego-centric grids of half the extent", "ego"),
+                   "world-turn": ("world-centric grids with the turning controller", "world"),
+                   "ego-compass": ("ego-centric grids with the compass controller", "ego")}
+
+
+def fair_marl_findings(table: dict) -> dict:
+    """The fair Table 3 (:func:`~hevbook.experiments.tables.marl_table`'s ``"fair"``) in
+    sentences: the verdict on its primary rows (every frame on the fixed arena, teams trained
+    until flat), the rotated rows as a robustness check, which cells hit their cap before going
+    flat, the learning speed, and the ablations against the cells they vary.
+
+    Args:
+        table: from :func:`~hevbook.experiments.tables.marl_table` (or ``table3.json``).
+
+    Returns:
+        ``{"verdict", "robustness", "found": [sentence, ...], "speed": [sentence, ...],
+        "ablations": [sentence, ...], "capped": [(row, column, seeds)], "headline"}``; empty
+        lists and ``"inconclusive"`` verdicts before any fair run has finished.
+    """
+    fair = table.get("fair") or {"rows": {}, "claim": "inconclusive",
+                                 "robustness": "inconclusive"}
+    rows = fair["rows"]
+    found, unlearned, better_rows = _frame_sentences(rows)
+    capped = [(name, column, cell["capped"]) for name, row in rows.items()
+              for column, cell in row["cells"].items() if cell.get("capped")]
+    for name, column, seeds in capped:
+        found.append(f"On {_row_title(rows[name])}, the {column} teams of seed"
+                     f"{'s' if len(seeds) > 1 else ''} {_and(map(str, seeds))} reached their "
+                     f"cap ({rows[name]['cap']:,} agent steps) before their training success "
+                     "went flat: those cells compare teams that were still learning.")
+    speed = []
+    for name, row in rows.items():
+        parts = []
+        for frame in FRAMES:
+            cell = row["cells"].get(frame)
+            if cell is None or "steps_to_success" not in cell:
+                continue
+            s = cell["steps_to_success"].get("0.5")
+            if s is None:
+                continue
+            parts.append(f"{FRAME_TITLES[frame]} {interval_text(s['agent_steps'], 1e-3, 0)} k "
+                         f"({s['reached']} of {s['of']} seeds)" if s["agent_steps"] else
+                         f"{FRAME_TITLES[frame]} never (0 of {s['of']} seeds)")
+        if parts:
+            speed.append(f"On {_row_title(row)}, agent steps to a training success of 0.5: "
+                         + "; ".join(parts) + ".")
+    ablations = []
+    for name, row in rows.items():
+        for column, (what, base) in ABLATION_TITLES.items():
+            cell, ref = row["cells"].get(column), row["cells"].get(base)
+            if cell is None or ref is None:
+                continue
+            a, b = cell["length"], ref["length"]
+            if _better(a, b, higher_is_better=False):
+                how = "finish sooner than"
+            elif _better(b, a, higher_is_better=False):
+                how = "finish later than"
+            else:
+                how = "are not told apart from"
+            ablations.append(f"On {_row_title(row)}, teams on {what} {how} "
+                             f"{FRAME_TITLES[base]} teams ({interval_text(a)} against "
+                             f"{interval_text(b)} decisions).")
+    compared = [n for n, r in rows.items() if r["verdict"] is not None and n not in unlearned
+                and r["arena"] != "rotated"]
+    headline = (f"{fair['claim']}: world-centric teams finish sooner in "
+                f"{len([n for n in better_rows if n in compared])} of the {len(compared)} "
+                "primary rows where teams learned")
+    return {"verdict": fair["claim"], "robustness": fair["robustness"], "found": found,
+            "speed": speed, "ablations": ablations, "capped": capped, "headline": headline}
 
 
 def _sign(iv: dict | None) -> int | None:
