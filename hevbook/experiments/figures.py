@@ -11,8 +11,8 @@ import numpy as np
 
 from ..render.figures import PAGE_WIDTH_IN, class_legend, reserve_legend_space
 from ..render.grids import grid_rgb
-from .findings import FRAME_TITLES
-from .grid import FRAMES
+from .findings import FRAME_TITLES, column_title
+from .grid import FRAMES, marl_column_name, marl_row_name
 
 #: the threshold at which a predicted probability counts as occupied (the tables' IoU at 0.4).
 THRESHOLD = 0.4
@@ -130,8 +130,9 @@ def marl_row_figure(table: dict, name: str, curves: dict[str, list[dict]]):
 
     Args:
         table: from :func:`~hevbook.experiments.tables.marl_table`.
-        name: a row of the table.
-        curves: frame -> the training curves of its runs (``result["train"]["curve"]`` as
+        name: a row of the table, or of its fair table (whose ablation columns are drawn
+            beside the frames).
+        curves: column -> the training curves of its runs (``result["train"]["curve"]`` as
             arrays), as :func:`marl_curves` gives them.
 
     Returns:
@@ -144,10 +145,12 @@ def marl_row_figure(table: dict, name: str, curves: dict[str, list[dict]]):
 
     from ..marl.plots import plot_intervals, plot_learning_curves
 
-    if name not in table["rows"]:
-        raise KeyError(f"no row {name!r} in Table 3; rows: {sorted(table['rows'])}")
-    row = table["rows"][name]
-    groups = {FRAME_TITLES[f]: curves[f] for f in FRAMES if curves.get(f)}
+    rows = {**table["rows"], **(table.get("fair") or {}).get("rows", {})}
+    if name not in rows:
+        raise KeyError(f"no row {name!r} in Table 3; rows: {sorted(rows)}")
+    row = rows[name]
+    columns = [c for c in row["cells"] if curves.get(c)]
+    groups = {column_title(c): curves[c] for c in columns}
     fig, (left, right) = plt.subplots(1, 2, figsize=(PAGE_WIDTH_IN, 3.4),
                                       gridspec_kw={"width_ratios": [1.25, 1]})
     from matplotlib.ticker import EngFormatter
@@ -159,8 +162,7 @@ def marl_row_figure(table: dict, name: str, curves: dict[str, list[dict]]):
     left.xaxis.set_major_formatter(EngFormatter(sep=""))  # 200k, not 200000
     left.set_ylim(-0.03, 1.1)
     left.set_title(f"{name} ({row['preset']}): training")
-    plot_intervals({FRAME_TITLES[f]: row["cells"][f]["length"]["runs"] for f in FRAMES
-                    if f in row["cells"] and curves.get(f)}, ax=right,
+    plot_intervals({column_title(c): row["cells"][c]["length"]["runs"] for c in columns}, ax=right,
                    xlabel=f"episode length (limit {row['limit']})")
     right.set_title("evaluation")
     reserve_legend_space(fig)
@@ -181,9 +183,9 @@ def marl_curves(results: list[dict], name: str) -> dict[str, list[dict]]:
     out: dict[str, list[dict]] = {}
     for r in results:
         run = r["run"]
-        if run["env"] + ("-fixed" if run["arena"] == "fixed" else "") != name:
+        if marl_row_name(run) != name:
             continue
-        out.setdefault(run["frame"], []).append(
+        out.setdefault(marl_column_name(run), []).append(
             {k: np.array([np.nan if v is None else v for v in vals], dtype=float)
              for k, vals in r["train"]["curve"].items()})
     return out

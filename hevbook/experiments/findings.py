@@ -240,6 +240,23 @@ ABLATION_TITLES = {"ego-half": ("ego-centric grids of half the extent", "ego"),
                    "ego-compass": ("ego-centric grids with the compass controller", "ego")}
 
 
+def column_title(column: str) -> str:
+    """A Table 3 column in a few words: a frame (:data:`FRAME_TITLES`) or an ablation
+    (``"ego-centric, half extent"``).
+
+    Args:
+        column: ``"world"``, ``"ego"``, ``"ego_forward"`` or an ablation's column
+            (:data:`ABLATION_TITLES`).
+    """
+    if column in FRAME_TITLES:
+        return FRAME_TITLES[column]
+    return _COLUMN_SHORT.get(column, column)
+
+
+_COLUMN_SHORT = {"ego-half": "ego-centric, half extent", "world-turn": "world-centric, turning",
+                 "ego-compass": "ego-centric, compass"}
+
+
 def fair_marl_findings(table: dict) -> dict:
     """The fair Table 3 (:func:`~hevbook.experiments.tables.marl_table`'s ``"fair"``) in
     sentences: the verdict on its primary rows (every frame on the fixed arena, teams trained

@@ -253,19 +253,18 @@ class MarlRun:
 
     @property
     def cell(self) -> str:
-        """The row of Table 3: its name, else the env with ``-fixed`` for a fixed arena."""
-        if self.row is not None:
-            return self.row
-        return self.env + ("-fixed" if self.arena == "fixed" else "")
+        """The row of Table 3 (:func:`marl_row_name`)."""
+        return marl_row_name(self.fields())
 
     @property
     def column(self) -> str:
-        """The row's column the run counts in: the frame, with the ablation after a dash."""
-        return self.frame + (f"-{self.variant}" if self.variant else "")
+        """The row's column the run counts in (:func:`marl_column_name`)."""
+        return marl_column_name(self.fields())
 
     @property
     def id(self) -> str:
-        return f"marl/{self.cell}/{self.column}/seed{self.seed}"
+        fields = self.fields()
+        return f"marl/{marl_row_name(fields)}/{marl_column_name(fields)}/seed{self.seed}"
 
     def env_options(self) -> dict:
         """The env options beside the preset: ``rotate_arena=False`` for a fixed arena, then
@@ -288,6 +287,26 @@ class MarlRun:
 
 
 _FAIR_FIELDS = ("row", "variant", "options", "cap")
+
+
+def marl_row_name(run: dict) -> str:
+    """The Table 3 row of a MARL run given as plain data (a result's ``run``, or
+    :meth:`MarlRun.fields`): its ``row``, else the env with ``-fixed`` for a fixed arena.
+
+    Args:
+        run: the run's fields (``env``, ``arena``, and ``row`` where it has one).
+    """
+    return run.get("row") or run["env"] + ("-fixed" if run["arena"] == "fixed" else "")
+
+
+def marl_column_name(run: dict) -> str:
+    """The column of its Table 3 row a MARL run counts in: its frame, with its ablation after
+    a dash (``ego-half``).
+
+    Args:
+        run: the run's fields (``frame``, and ``variant`` where it has one).
+    """
+    return run["frame"] + (f"-{run['variant']}" if run.get("variant") else "")
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ import numpy as np
 from ..marl.evaluate import PAPER_UNIT
 from ..marl.stats import probability_of_improvement, stratified_bootstrap_ci
 from .findings import no_team_learned
-from .grid import FRAMES
+from .grid import FRAMES, marl_column_name, marl_row_name
 
 #: Table 2 of the paper: HEV-CVT validation IoU (%), one model per cell.
 PAPER_TABLE2 = {"push_block": {"world": 96.94, "ego": 63.87, "ego_forward": 64.22},
@@ -490,13 +490,12 @@ def _marl_rows(results: list[dict]) -> dict:
     rows: dict[str, dict] = {}
     for r in results:
         run = r["run"]
-        cell_name = run.get("row") or run["env"] + ("-fixed" if run["arena"] == "fixed" else "")
+        cell_name = marl_row_name(run)
         row = rows.setdefault(cell_name, {"env": run["env"], "preset": run["preset"],
                                           "arena": run["arena"], "limit": r["limit"],
                                           "steps": run["steps"], "cap": run.get("cap"),
                                           "_runs": {}})
-        column = run["frame"] + (f"-{run['variant']}" if run.get("variant") else "")
-        row["_runs"].setdefault(column, []).append(r)
+        row["_runs"].setdefault(marl_column_name(run), []).append(r)
     for name, row in rows.items():
         cells = {}
         columns = [f for f in FRAMES if f in row["_runs"]] + [
@@ -579,8 +578,7 @@ def loop_table(results: list[dict]) -> dict:
         team = r["run"]["team"]
         # the teams on a grounded model's maps are a row of their own (ENV-grounded)
         grounding = r["run"].get("perception", {}).get("grounding", "none")
-        cell = (team["env"] + ("-fixed" if team["arena"] == "fixed" else "")
-                + ("-grounded" if grounding == "estimated" else ""))
+        cell = marl_row_name(team) + ("-grounded" if grounding == "estimated" else "")
         rows.setdefault(cell, {"env": team["env"], "preset": team["preset"],
                                "limit": r["limit"], "grounding": grounding,
                                "_runs": []})["_runs"].append(r)
