@@ -24,6 +24,13 @@ together do not move it at all, k agents accelerate it at about 1 u/s^2 up to th
 **Rewards.** The moment a block touches the goal strip it is removed and the team gets its size
 as group reward (+1, +2, +3; 12 in all). Every decision costs ``0.5 / max_steps``, so a full
 episode of doing nothing scores -0.5. Every agent's reward is the group reward.
+With ``shaping`` s > 0 (design; 0, the paper's reward, by default) each decision also pays the
+change of a potential that counts how far the blocks have come:
+``s * sum_k size_k (1 - min(g_k, D) / D) / sum_k size_k`` over the episode's blocks, with g_k
+the gap between block k and the goal strip (0 once it is in) and D = ``SHAPING_DISTANCE``, a
+third of the arena's side. Over an episode these rewards sum to the potential's change from
+start to end, at most s, so they cannot be farmed (potential-based shaping, Ng, Harada and
+Russell 1999); a block that one agent cannot move earns nothing until enough agents push it.
 
 **Termination and truncation.** The episode terminates when every block is in; it is truncated
 after ``max_steps`` decisions (1,000 = 5,000 physics steps, the stock limit).
@@ -63,6 +70,9 @@ RL_CELLS = 32
 GT_CELLS = 64
 GRID_MARGIN = 1.024  # grids cover the arena plus 2.4 % so the walls show at the edges
 _NO_DISCS = np.zeros((0, 5))  # Push Block has no disc footprints
+#: design: with ``shaping``, the gap to the goal (as a share of the arena's side) beyond which a
+#: block's progress earns nothing (module docstring, **Rewards**)
+SHAPING_DISTANCE = 1 / 3
 
 
 def _block_counts(x):
@@ -87,6 +97,8 @@ OPTIONS = {
     "arena_size": Option(ARENA_SIZE, float_in(12.0, 50.0), "side of the square arena"),
     "goal_depth": Option(GOAL_DEPTH, float_in(1.0, 8.0), "depth of the goal strip"),
     "max_steps": Option(1000, int_in(1, 100_000), "decisions before truncation"),
+    "shaping": Option(0.0, float_in(0.0, 1.0),
+                      "weight of the potential-based progress reward (0: the paper's reward)"),
     "rotate_arena": Option(True, is_bool, "put the goal on a random wall at each reset"),
     "grid_cells": Option(RL_CELLS, int_in(8, 128), "cells a side of the agents' grids"),
     "block_goal_gap": Option(None, _gap, "blocks spawn with the circle around each at most this "
@@ -164,6 +176,7 @@ class PushBlockEnv(ArenaEnv):
         self.half = o["arena_size"] / 2
         self.max_steps = o["max_steps"]
         self.time_penalty_per_step = -0.5 / self.max_steps
+        self.shaping = float(o["shaping"])
         self.RL_GRID = (o["grid_cells"], o["grid_cells"])
         self.rl_cell_size = o["arena_size"] * GRID_MARGIN / o["grid_cells"]
         self.gt_cell_size = o["arena_size"] * GRID_MARGIN / GT_CELLS
@@ -203,6 +216,8 @@ class PushBlockEnv(ArenaEnv):
                 friction_torque=BLOCK_FRICTION_IN_PUSHES[size] * AGENT_PUSH * size / 3,
                 collision_type=CT_BLOCK)
             self.blocks[next(iter(body.shapes))] = (body, size)
+        self._sizes_total, self._sizes_in = float(sum(sizes)), 0.0
+        self._potential = self.shaping_potential()
         for i, (x, y) in enumerate(centers[len(sizes):]):
             body, control = world.add_agent("box", self.AGENT_SIZE, self.AGENT_MASS,
                                             self.AGENT_PUSH, (x, y),
@@ -290,9 +305,32 @@ class PushBlockEnv(ArenaEnv):
                 self._block_arrays = None
                 self._world.remove_body(body)
                 reward += float(size)
+                self._sizes_in += float(size)
                 events.append(f"block{size}_in_goal")
         self.success = not self.blocks
+        if self.shaping:
+            potential = self.shaping_potential()
+            reward += potential - self._potential
+            self._potential = potential
         return reward, events, [], self.success
+
+    def shaping_potential(self) -> float:
+        """The potential of the progress reward (module docstring, **Rewards**): ``shaping``
+        times the size-weighted share of the way the episode's blocks have come (0 without
+        ``shaping``).
+
+        Returns:
+            The potential, a float in ``[0, shaping]``.
+        """
+        if not self.shaping or not self._sizes_total:
+            return 0.0
+        reach = SHAPING_DISTANCE * 2 * self.half
+        edge = self.half - self.options["goal_depth"]  # the strip's edge along goal_normal
+        come = self._sizes_in
+        for body, size in self.blocks.values():
+            gap = max(0.0, edge - float(np.array(body.position) @ self.goal_normal) - size / 2)
+            come += size * (1.0 - min(gap, reach) / reach)
+        return self.shaping * come / self._sizes_total
 
     # -- for heuristics and cameras ---------------------------------------------------------
     def block_states(self) -> list[tuple[np.ndarray, float, int]]:
