@@ -183,3 +183,41 @@ def test_the_scripted_team_finishes_coop(frame):
     result = evaluate_policy(env, heuristic_policy("push_block"), range(6))
     assert result["success"] >= (1.0 if frame == "world" else 0.66), result
     assert result["length"] < env.max_steps, result
+
+
+@pytest.mark.parametrize("pushers", [1, 2])
+def test_shaping_pays_only_for_blocks_that_move_towards_the_goal(pushers):
+    """With ``shaping``, the rewards beyond the time penalty are the potential's change: one
+    agent pushing the size-2 block towards the goal earns nothing, two earn it."""
+    env = hevbook.make_env("push_block", preset="coop", rotate_arena=False, shaping=0.5)
+    env.reset(seed=0)
+    blocks = {size: body for body, size in env.blocks.values()}
+    _teleport(env, blocks[2], (0.0, 0.0))
+    _teleport(env, blocks[1], (-5.0, 5.0))
+    spots = [(0.52, 1.6), (-0.52, 1.6)][:pushers] + [(5.0, 5.0), (3.0, 5.0)][:3 - pushers]
+    for i, xy in enumerate(spots):
+        _teleport(env, env._bodies[i], xy, -np.pi / 2, env._controls[i])
+    start = env._potential = env.shaping_potential()
+    assert 0.0 < start < 0.5
+    paid = 0.0
+    for _ in range(10):  # push south, towards the goal
+        _, rewards, *_ = env.step({a: (np.array([2, 0]) if env.agent_name_mapping[a] < pushers
+                                       else np.array([0, 0])) for a in env.agents})
+        paid += rewards["agent_0"] - env.time_penalty_per_step
+    assert paid == pytest.approx(env.shaping_potential() - start, abs=1e-9)
+    if pushers == 1:  # it creeps by at most a few hundredths of a unit (see the coop test)
+        assert abs(paid) < 3e-3, paid
+    else:
+        assert paid > 0.01, paid
+
+
+def test_shaping_ends_at_its_weight_and_zero_keeps_the_papers_reward():
+    rewards = {}
+    for shaping in (0.0, 0.5):
+        env = hevbook.make_env("push_block", preset="coop", rotate_arena=False, shaping=shaping)
+        result = evaluate_policy(env, heuristic_policy("push_block"), [3])
+        rewards[shaping] = result["return"]
+        assert result["success"] == 1.0
+        assert env.shaping_potential() == pytest.approx(shaping)  # every block in
+    # the shaped return adds the potential's change: its end (0.5) less its start
+    assert 0.0 < rewards[0.5] - rewards[0.0] < 0.5
