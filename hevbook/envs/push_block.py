@@ -83,6 +83,14 @@ def _block_counts(x):
     return None
 
 
+def _frictions(x):
+    if (not isinstance(x, (tuple, list)) or len(x) != 3
+            or any(isinstance(f, bool) or not isinstance(f, (int, float)) or not 0 <= f <= 5
+                   for f in x)):
+        return "three numbers (blocks of size 1, 2, 3), each in [0, 5] agent pushes"
+    return None
+
+
 def _gap(x):
     if x is None:
         return None
@@ -101,6 +109,9 @@ OPTIONS = {
                       "weight of the potential-based progress reward (0: the paper's reward)"),
     "rotate_arena": Option(True, is_bool, "put the goal on a random wall at each reset"),
     "grid_cells": Option(RL_CELLS, int_in(8, 128), "cells a side of the agents' grids"),
+    "block_friction": Option(tuple(BLOCK_FRICTION_IN_PUSHES[k] for k in BLOCK_SIZES), _frictions,
+                             "floor friction of blocks of size 1, 2 and 3 in agent pushes "
+                             "(k - 1/2: k - 1 agents cannot move a size-k block)"),
     "block_goal_gap": Option(None, _gap, "blocks spawn with the circle around each at most this "
                              "far from the goal (None: anywhere in the spawn square); for "
                              "curricula"),
@@ -137,6 +148,12 @@ PRESETS = {
     # the frame; a random team delivered no block in 30 episodes.
     "coop": {"arena_size": 15.0, "goal_depth": 3.0, "n_agents": 3, "block_counts": (1, 1, 0),
              "max_steps": 150, "block_goal_gap": 2.5},
+    # The warm-up stage of ``coop``'s curriculum: the same arena and team with its size-1 block
+    # alone, at most 1 from the goal. A random team delivers no size-2 block in ``coop`` (0 of
+    # 60 episodes, arena fixed) and so gives a learner nothing to start from; here it finishes
+    # 3 of 100, about as often as in ``tiny`` (2 of 60).
+    "coop_warmup": {"arena_size": 15.0, "goal_depth": 3.0, "n_agents": 3,
+                    "block_counts": (1, 0, 0), "max_steps": 150, "block_goal_gap": 1.0},
 }
 
 
@@ -212,8 +229,8 @@ class PushBlockEnv(ArenaEnv):
         for (x, y), size in zip(centers, sizes):
             body = world.add_sliding_body(
                 "box", float(size), BLOCK_MASS[size], (x, y), float(rng.uniform(0, 2 * np.pi)),
-                friction_force=BLOCK_FRICTION_IN_PUSHES[size] * AGENT_PUSH,
-                friction_torque=BLOCK_FRICTION_IN_PUSHES[size] * AGENT_PUSH * size / 3,
+                friction_force=o["block_friction"][size - 1] * AGENT_PUSH,
+                friction_torque=o["block_friction"][size - 1] * AGENT_PUSH * size / 3,
                 collision_type=CT_BLOCK)
             self.blocks[next(iter(body.shapes))] = (body, size)
         self._sizes_total, self._sizes_in = float(sum(sizes)), 0.0
