@@ -106,7 +106,7 @@ def test_unknown_names_are_refused_with_what_is_allowed():
     with pytest.raises(ValueError, match=r"unknown option 'agents'.*allowed: \[.*'n_agents'"):
         hevbook.make_env("push_block", agents=3)
     with pytest.raises(ValueError, match=r"unknown preset 'huge'.*allowed: \['book', "
-                       r"'book_gap1', 'book_gap2.5', 'coop', 'small', 'tiny'\]"):
+                       r"'book_gap1', 'book_gap2.5', 'coop', 'coop_warmup', 'small', 'tiny'\]"):
         hevbook.make_env("push_block", preset="huge")
 
 

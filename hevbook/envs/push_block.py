@@ -37,8 +37,8 @@ after ``max_steps`` decisions (1,000 = 5,000 physics steps, the stock limit).
 
 **Options** (``make_env`` keywords; defaults are the paper's): see :data:`OPTIONS`.
 Presets: ``small``, ``book`` and its curriculum stages ``book_gap1`` and ``book_gap2.5``,
-``tiny``, and ``coop`` (3 agents, a size-2 and a size-1 block: a task that needs two agents to
-push together): see :data:`PRESETS`.
+``tiny``, ``coop`` (3 agents, a size-2 and a size-1 block: a task that needs two agents to
+push together) and its curriculum's first stage ``coop_warmup``: see :data:`PRESETS`.
 
 Version history: v0 (hevbook 0.1.0).
 """
