@@ -99,3 +99,21 @@ def test_a_run_trains_past_its_steps_until_the_rule_or_the_cap(tmp_path):
                    max_agent_steps=20)
     with pytest.raises(ValueError, match="needs a convergence rule"):
         train_poca(config, 40, str(tmp_path / "y"), progress=False, max_agent_steps=80)
+
+
+def test_a_curriculum_converges_only_in_its_last_stage(tmp_path):
+    from hevbook.marl.poca import final_stage_rows
+
+    rows = [{"agent_steps": k, "success": 1.0, "stage": 0} for k in range(5)] + [
+        {"agent_steps": 5 + k, "success": 0.0, "stage": 1} for k in range(3)]
+    assert final_stage_rows(rows, 2) == rows[5:] and final_stage_rows(rows, 3) == []
+    # episodes of 4 decisions, flat at once, but the first stage never promotes (its window of
+    # 10,000 episodes is more than the run plays): the rule that stopped the one-stage run at
+    # its nominal steps now waits for the cap
+    always = ConvergenceRule(window=0.9, tolerance=1.0, min_rows=2)
+    staged = POCAConfig(env="push_block", curriculum=("book", "book_gap1"), lr_final=1e-4,
+                        env_options={"max_steps": 4}, promote_window=10_000, **TINY)
+    row = train_poca(staged, 40, str(tmp_path / "staged"), progress=False, convergence=always,
+                     max_agent_steps=96)
+    assert row["stage"] == 0 and row["agent_steps"] >= 96
+    assert not row["convergence"]["converged"] and row["convergence"]["window_rows"] == 0

@@ -554,10 +554,16 @@ def _team_complete(out: str, steps: int) -> bool:
 SPEED_THRESHOLDS = (0.5, 0.8)
 
 
-def _log_rows(log: dict) -> list[dict]:
-    """A run's log columns as rows of ``agent_steps`` and ``success``."""
-    return [{"agent_steps": float(a), "success": float(s)}
-            for a, s in zip(log.get("agent_steps", ()), log.get("success", ()))]
+def _log_rows(log: dict, stages: int) -> list[dict]:
+    """A run's log columns as rows of ``agent_steps`` and ``success``, those of the last of its
+    ``stages`` curriculum stages (:func:`~hevbook.marl.poca.final_stage_rows`)."""
+    from ..marl.poca import final_stage_rows
+
+    steps = log.get("agent_steps", ())
+    stage = log["stage"] if "stage" in log else [0] * len(steps)
+    rows = [{"agent_steps": float(a), "success": float(s), "stage": int(k)}
+            for a, s, k in zip(steps, log.get("success", ()), stage)]
+    return final_stage_rows(rows, stages)
 
 
 def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
@@ -579,7 +585,7 @@ def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
     train = {"agent_steps": int(row["agent_steps"]), "seconds": train_seconds,
              "threads": threads, "curve": _curve(log)}
     if run.cap is not None:  # trained until flat: whether it got there, and how fast it learnt
-        rows = _log_rows(log)
+        rows = _log_rows(log, len(dict(run.settings).get("curriculum", ())) or 1)
         train["convergence"] = _plain(ConvergenceRule().check(rows))
         train["capped"] = not train["convergence"]["converged"]
         train["steps_to_success"] = {f"{t:g}": steps_to_success(rows, t)

@@ -1248,8 +1248,9 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
     The learning rate, beta and epsilon go from their first to their final values over
     ``total_agent_steps``. A run with a ``convergence`` rule then keeps training at the final
     values (a constant tail: give ``lr_final`` a floor above 0), checking the rule after every
-    update, and stops when it holds or at ``max_agent_steps``; the rule is saved as
-    ``convergence.json`` beside the config.
+    update on the rows of the curriculum's last stage (:func:`final_stage_rows`; a run still in
+    an earlier stage has not converged), and stops when it holds or at ``max_agent_steps``; the
+    rule is saved as ``convergence.json`` beside the config.
 
     Args:
         config: the run's hyperparameters.
@@ -1396,7 +1397,8 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
             return True
         if counters["agent_steps"] < total_agent_steps:
             return False
-        return convergence.check(rows)["converged"]  # past the nominal steps: a rule is set
+        # past the nominal steps a rule is set; it reads the last stage of a curriculum only
+        return convergence.check(final_stage_rows(rows, len(stages)))["converged"]
 
     bar = tqdm(total=total_agent_steps, initial=min(counters["agent_steps"], total_agent_steps),
                disable=not progress, unit=" agent steps", dynamic_ncols=True)
@@ -1467,5 +1469,20 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
             collector.close()
     checkpoint()
     if convergence is not None:
-        row = {**row, "convergence": convergence.check(rows)}
+        row = {**row, "convergence": convergence.check(final_stage_rows(rows, len(stages)))}
     return row
+
+
+def final_stage_rows(rows: list[dict], stages: int) -> list[dict]:
+    """The log rows of a run's last curriculum stage (all of them without a curriculum): what
+    its convergence and learning speed are read from, since an earlier stage's success is
+    another task's.
+
+    Args:
+        rows: log rows in order, each with ``stage``.
+        stages: how many stages the run has (1 without a curriculum).
+
+    Returns:
+        The rows whose ``stage`` is the last one.
+    """
+    return [r for r in rows if int(r.get("stage", 0)) == stages - 1]
