@@ -733,36 +733,48 @@ def perception_markdown(table: dict, per_class: bool = True) -> str:
     return (first + "\n" if table["rows"] else "") + report_markdown(again)
 
 
-def marl_markdown(table: dict) -> str:
+def marl_markdown(table: dict, fair: bool = True) -> str:
     """Table 3 as Markdown: success, episode length and objects delivered per frame beside the
-    paper; then the fair table (:func:`marl_table`'s ``"fair"``) with each cell's convergence
-    and learning speed.
+    paper; then the fair table (:func:`marl_table`'s ``"fair"``, :func:`fair_markdown`) with
+    each cell's convergence and learning speed.
 
     Args:
         table: from :func:`marl_table`.
+        fair: also the fair table, where it has runs.
     """
     lines = _marl_rows_markdown(table["rows"])
     lines += ["", f"Claim (world-centric teams finish sooner): **{table['claim']}**.", ""]
     lines += _marl_verdicts(table["rows"])
-    fair = table.get("fair") or {}
-    if fair.get("rows"):
-        lines += ["", "Fair Table 3 (every frame on the same arena, teams trained until their "
-                  "training success is flat or their cap):", ""]
-        lines += _marl_rows_markdown(fair["rows"])
-        lines += ["", "| row | column | seeds capped | agent steps trained | agent steps to "
-                  "training success 0.5 (seeds that got there) | to 0.8 |", "|---" * 6 + "|"]
-        for name, row in fair["rows"].items():
-            for column, cell in row["cells"].items():
-                speed = [f"{_fmt(s['agent_steps'], 1e-3, 0)} k ({s['reached']}/{s['of']})"
-                         if s["agent_steps"] else f"- (0/{s['of']})"
-                         for s in cell["steps_to_success"].values()]
-                capped = ", ".join(map(str, cell["capped"])) or "none"
-                lines.append(f"| {name} | {column} | {capped} | "
-                             f"{_fmt(cell['agent_steps'], 1e-3, 0)} k | " + " | ".join(speed)
-                             + " |")
-        lines += ["", f"Claim on the primary rows (arena fixed): **{fair['claim']}**; on the "
-                  f"rotated rows: **{fair['robustness']}**.", ""]
-        lines += _marl_verdicts(fair["rows"])
+    rows = (table.get("fair") or {}).get("rows")
+    if fair and rows:
+        lines += ["", fair_markdown(table["fair"])]
+    return "\n".join(lines) + "\n"
+
+
+def fair_markdown(fair: dict) -> str:
+    """The fair Table 3 (:func:`marl_table`'s ``"fair"``) as Markdown: the rows as in Table 3,
+    then each cell's convergence and learning speed, then the verdicts.
+
+    Args:
+        fair: ``marl_table(...)["fair"]``.
+    """
+    lines = ["Fair Table 3 (every frame on the same arena, teams trained until their training "
+             "success is flat or their cap):", ""]
+    lines += _marl_rows_markdown(fair["rows"])
+    lines += ["", "| row | column | seeds capped | agent steps trained | agent steps to "
+              "training success 0.5 (seeds that got there) | to 0.8 |", "|---" * 6 + "|"]
+    for name, row in fair["rows"].items():
+        for column, cell in row["cells"].items():
+            speed = [f"{_fmt(s['agent_steps'], 1e-3, 0)} k ({s['reached']}/{s['of']})"
+                     if s["agent_steps"] else f"- (0/{s['of']})"
+                     for s in cell["steps_to_success"].values()]
+            capped = ", ".join(map(str, cell["capped"])) or "none"
+            lines.append(f"| {name} | {column} | {capped} | "
+                         f"{_fmt(cell['agent_steps'], 1e-3, 0)} k | " + " | ".join(speed)
+                         + " |")
+    lines += ["", f"Claim on the primary rows (arena fixed): **{fair['claim']}**; on the "
+              f"rotated rows: **{fair['robustness']}**.", ""]
+    lines += _marl_verdicts(fair["rows"])
     return "\n".join(lines) + "\n"
 
 
