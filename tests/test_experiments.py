@@ -126,30 +126,34 @@ def test_the_fair_table_plays_every_frame_on_one_arena_until_flat_first_row_firs
     assert fair == [r for r in experiments.grid("marl", profile) if r.row is not None]
     ids = [r.id for r in fair]
     assert len(ids) == len(set(ids))
-    rows = [row[0] for row in experiments.FAIR_ROWS[profile]]
+    rows = [row.name for row in experiments.FAIR_ROWS[profile]]
     assert [r.row for r in fair] == sorted((r.row for r in fair), key=rows.index)
     first = [r for r in fair if r.row == rows[0]]
     # the first row's three frames, seed by seed, before its ablations
     assert [(r.seed, r.column) for r in first[:6]] == [
         (0, "world"), (0, "ego"), (0, "ego_forward"), (1, "world"), (1, "ego"),
         (1, "ego_forward")]
-    for name, env, preset, arena, options, steps, cap, n_seeds in experiments.FAIR_ROWS[profile]:
-        runs = [r for r in fair if r.row == name]
+    for row in experiments.FAIR_ROWS[profile]:
+        runs = [r for r in fair if r.row == row.name]
         assert {r.frame for r in runs} == set(experiments.FRAMES)
         plain = [r for r in runs if not r.variant]
-        assert len(plain) == 3 * n_seeds
+        assert len(plain) == 3 * row.seeds
         for r in runs:
-            assert r.cap is not None and r.cap >= r.steps and r.settings == FAIR_SETTINGS[profile]
-            assert dict(r.settings)["lr_final"] > 0  # a floor: the tail after the steps learns
+            settings = dict(r.settings)
+            assert r.cap == row.cap >= r.steps == row.steps
+            assert r.settings[:len(FAIR_SETTINGS[profile])] == FAIR_SETTINGS[profile]
+            assert settings["lr_final"] > 0  # a floor: the tail after the steps learns
+            # a curriculum ends on the row's preset, the one the teams are evaluated on
+            assert settings.get("curriculum", (r.preset,))[-1] == r.preset
             o = r.env_options()
-            assert o.get("rotate_arena") is (False if arena == "fixed" else None)
-            if env == "dungeon_escape":  # the has-key signal in a channel of its own
+            assert o.get("rotate_arena") is (False if row.arena == "fixed" else None)
+            if row.env == "dungeon_escape":  # the has-key signal in a channel of its own
                 assert o["key_signal"] == "channel"
             if r.variant:
                 frame, extra = experiments.ABLATIONS[r.variant]
                 assert r.frame == frame and set(dict(extra).items()) <= set(o.items())
-        if profile != "ci" and arena != "rotated":
-            assert n_seeds == 5
+        if profile != "ci" and row.arena != "rotated":
+            assert row.seeds == 5
     ablated = {r.variant for r in fair if r.variant}
     if any(row == experiments.ABLATION_ROW for row in rows):
         assert ablated == set(experiments.ABLATIONS)

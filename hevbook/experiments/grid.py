@@ -679,36 +679,63 @@ def marl_grid(profile: str) -> list[MarlRun]:
     return runs + fair_marl_grid(profile)
 
 
-#: the fair Table 3's rows (issue 21), per profile: ``(name, env, preset, arena, options,
-#: steps, cap, seeds)``. Every frame of a row plays on the same arena; each run trains for
-#: ``steps`` agent steps, then on at its schedule's final values until its training success is
-#: flat (:class:`~hevbook.marl.convergence.ConvergenceRule`) or ``cap``. ``seeds`` is how many of
-#: the profile's MARL seeds the row gets. The primary rows are in the paper's setting (the arena
-#: fixed; Planar Construction's stadium has nothing to rotate), with Dungeon Escape's has-key
-#: signal in a channel of its own in every frame (``key_signal="channel"``) and Planar
-#: Construction on ``few_pucks``, whose episodes trained teams can finish. The rotated rows are
-#: the robustness check.
+@dataclass(frozen=True)
+class FairRow:
+    """One row of the fair Table 3 (:data:`FAIR_ROWS`): every frame of it plays on the same
+    arena, and each run trains for ``steps`` agent steps, then on at its schedule's final values
+    until its training success is flat (:class:`~hevbook.marl.convergence.ConvergenceRule`) or
+    ``cap``.
+
+    Attributes:
+        name: the row's name (the runs' ``row``).
+        env: the env.
+        preset: the preset trained and evaluated on.
+        arena: ``"fixed"``, ``"rotated"`` or ``"none"`` (Planar Construction's stadium).
+        steps: nominal agent steps.
+        cap: the most agent steps a run trains.
+        seeds: how many of the profile's MARL seeds the row gets.
+        options: env options beside the preset, as ``(name, value)`` pairs.
+        curriculum: presets trained on in order before ``preset``, its last stage
+            (:class:`~hevbook.marl.poca.POCAConfig`'s ``curriculum``); ``()``: none.
+    """
+
+    name: str
+    env: str
+    preset: str | None
+    arena: str
+    steps: int
+    cap: int
+    seeds: int
+    options: tuple = ()
+    curriculum: tuple = ()
+
+
+_KEY_CHANNEL = (("key_signal", "channel"),)
+#: the fair Table 3's rows (issue 21), per profile (:class:`FairRow`). The primary rows are in
+#: the paper's setting (the arena fixed; Planar Construction's stadium has nothing to rotate),
+#: with Dungeon Escape's has-key signal in a channel of its own in every frame
+#: (``key_signal="channel"``) and Planar Construction on ``few_pucks``, whose episodes trained
+#: teams can finish. The rotated rows are the robustness check.
 FAIR_ROWS = {
-    "ci": (("push_block-coop-fixed", "push_block", "coop", "fixed", (), 2_048, 4_096, 2),
-           ("dungeon_escape-fixed", "dungeon_escape", "slow_dragon", "fixed",
-            (("key_signal", "channel"),), 2_048, 4_096, 1)),
-    "book": (("push_block-coop-fixed", "push_block", "coop", "fixed", (),
-              FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 5),
-             ("dungeon_escape-fixed", "dungeon_escape", "book", "fixed",
-              (("key_signal", "channel"),), FAIR_STEPS["dungeon_escape"],
-              FAIR_CAPS["dungeon_escape"], 5),
-             ("planar_construction-few_pucks", "planar_construction", "few_pucks", "none", (),
-              FAIR_STEPS["planar_construction"], FAIR_CAPS["planar_construction"], 5),
-             ("push_block-coop-rotated", "push_block", "coop", "rotated", (),
-              FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 2),
-             ("dungeon_escape-rotated", "dungeon_escape", "book", "rotated",
-              (("key_signal", "channel"),), FAIR_STEPS["dungeon_escape"],
-              FAIR_CAPS["dungeon_escape"], 2)),
-    "paper": (("push_block-fixed", "push_block", None, "fixed", (), 15_000_000, 30_000_000, 5),
-              ("dungeon_escape-fixed", "dungeon_escape", None, "fixed",
-               (("key_signal", "channel"),), 20_000_000, 40_000_000, 5),
-              ("planar_construction", "planar_construction", None, "none", (), 20_000_000,
-               40_000_000, 5)),
+    "ci": (FairRow("push_block-coop-fixed", "push_block", "coop", "fixed", 2_048, 4_096, 2),
+           FairRow("dungeon_escape-fixed", "dungeon_escape", "slow_dragon", "fixed", 2_048,
+                   4_096, 1, _KEY_CHANNEL)),
+    "book": (FairRow("push_block-coop-fixed", "push_block", "coop", "fixed",
+                     FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 5),
+             FairRow("dungeon_escape-fixed", "dungeon_escape", "book", "fixed",
+                     FAIR_STEPS["dungeon_escape"], FAIR_CAPS["dungeon_escape"], 5, _KEY_CHANNEL),
+             FairRow("planar_construction-few_pucks", "planar_construction", "few_pucks", "none",
+                     FAIR_STEPS["planar_construction"], FAIR_CAPS["planar_construction"], 5),
+             FairRow("push_block-coop-rotated", "push_block", "coop", "rotated",
+                     FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 2),
+             FairRow("dungeon_escape-rotated", "dungeon_escape", "book", "rotated",
+                     FAIR_STEPS["dungeon_escape"], FAIR_CAPS["dungeon_escape"], 2,
+                     _KEY_CHANNEL)),
+    "paper": (FairRow("push_block-fixed", "push_block", None, "fixed", 15_000_000, 30_000_000, 5),
+              FairRow("dungeon_escape-fixed", "dungeon_escape", None, "fixed", 20_000_000,
+                      40_000_000, 5, _KEY_CHANNEL),
+              FairRow("planar_construction", "planar_construction", None, "none", 20_000_000,
+                      40_000_000, 5)),
 }
 #: the ablations of the fair table's first row (:data:`ABLATION_ROW`): name -> (frame, env
 #: options). ``half``: the ego grid's extent halved (``ego_extent=0.5``, the cells outside
@@ -739,18 +766,19 @@ def fair_marl_grid(profile: str) -> list[MarlRun]:
     _check_profile(profile)
     s = _SCALE[profile]
     runs = []
-    for name, env, preset, arena, options, steps, cap, n_seeds in FAIR_ROWS[profile]:
+    for row in FAIR_ROWS[profile]:
         columns = [(frame, "", ()) for frame in FRAMES]
-        if name == ABLATION_ROW:
+        if row.name == ABLATION_ROW:
             columns += [(frame, variant, extra) for variant, (frame, extra) in ABLATIONS.items()]
-        seeds = s["marl_seeds"][:n_seeds]
+        seeds = s["marl_seeds"][:row.seeds]
         cells = [(seed, c) for seed in seeds for c in columns[:len(FRAMES)]]
         cells += [(seed, c) for c in columns[len(FRAMES):] for seed in seeds]
+        settings = FAIR_SETTINGS[profile] + ((("curriculum", row.curriculum + (row.preset,)),)
+                                             if row.curriculum else ())
         for seed, (frame, variant, extra) in cells:
-            runs.append(MarlRun(profile, env, frame, seed, steps, preset, arena,
-                                s["eval_episodes"], FAIR_SETTINGS[profile], row=name,
-                                variant=variant, options=tuple(options) + tuple(extra),
-                                cap=cap))
+            runs.append(MarlRun(profile, row.env, frame, seed, row.steps, row.preset, row.arena,
+                                s["eval_episodes"], settings, row=row.name, variant=variant,
+                                options=tuple(row.options) + tuple(extra), cap=row.cap))
     return runs
 
 
