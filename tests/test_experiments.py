@@ -92,7 +92,7 @@ def test_the_grids_hold_the_settings_the_tables_need():
     pb, pc = (next(r for r in perception if r.env == e and r.steps == 3000)
               for e in ("push_block", "planar_construction"))
     measured = importlib.import_module("hevbook.experiments.cost")._COST
-    visible_sample_s = measured["visibility_record_factor"] * measured["record_sample_s"]
+    visible_sample_s = measured["visibility_record_sample_s"]
     assert cost["cpu_hours"]["loop_grounded"] == pytest.approx((
         sum(experiments.training_cost(m) + experiments.scoring_cost(m) for m in models.values())
         + sum(r.episodes * limits[r.env] for r in grounded_loop) * measured["loop_decision_s"]
@@ -412,7 +412,7 @@ def test_the_grounded_grid_answers_its_question_first_and_leaves_the_old_ids_alo
     planar = [r for r in grounded if r.env == "planar_construction"]
     assert all(r.heldout.name == "planar_construction-heldout-colours-short" for r in planar)
     assert planar[0].heldout.options["color_hues"] == [300.0, 360.0]
-    # every seed for the cells Table 2 turns on, the first seed for the rest: 21 runs
+    # every seed for the cells Table 2 turns on, the first seed for the rest: 19 runs
     every = set(experiments.GROUNDED_EVERY_SEED)
     for r in grounded:
         assert r.seed == 0 or (r.dataset.name, r.target) in every, r.id
@@ -422,7 +422,7 @@ def test_the_grounded_grid_answers_its_question_first_and_leaves_the_old_ids_alo
     assert {r.dataset.name for r in grounded} == {
         "push_block-fixed-short", "push_block-rotated-short", "dungeon_escape-fixed-short",
         "dungeon_escape-rotated-short", "planar_construction-short"}
-    assert len(grounded) == 5 + 2 * 2 + 1 + 6 + 5
+    assert len(grounded) == 5 + 2 * 2 + 1 + 6 + 3  # Planar Construction: seed 0 of each frame
     with pytest.raises(ValueError, match="unknown grounding 'gps'"):
         experiments.PerceptionRun("ci", spec, "world", 0, 4, grounding="gps")
     with pytest.raises(ValueError, match="needs episode_steps"):

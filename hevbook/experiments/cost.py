@@ -23,9 +23,10 @@ from .grid import (MarlRun, PerceptionRun, _preset_options, datasets, fair_marl_
 #: out (Push Block ``tiny`` 0.63, its ego frame 0.65; Dungeon Escape ``book`` 1.00; Planar
 #: Construction ``book`` 1.10; before them the grid's own runs took 0.94, 1.21 and 1.24).
 #: Recording and closed-loop costs count every episode to its limit: an upper bound.
-#: A sample recorded with visibility and occlusion costs ``visibility_record_factor`` times one
-#: without (60 samples of Push Block fixed, 120 x 56: 0.036 s each with them, 0.016 without,
-#: one process while others used the machine, 2026-12-18).
+#: A sample recorded with visibility and occlusion costs ``visibility_record_sample_s``: the
+#: grid's own recording of ``push_block-fixed-short`` took 777 s for its 20,000 samples and 142 s
+#: for the 4,000 of its report set, one process beside one or two other runs (2026-12-24), where
+#: 60 samples timed alone had given 0.036 s each with them and 0.016 without (2026-12-18).
 #: The grounded grid's runs (short-episode datasets, shuffled, the east-west flip, a pose head,
 #: bearing and range biases and the floor projection) cost ``grounded_step_s`` a step: each env's
 #: finished 4,000-step runs' training wall time over their steps, one thread beside one or two
@@ -42,7 +43,7 @@ _COST = {"perception_step_s": {"push_block": 0.315, "dungeon_escape": 0.315,
          "grounded_step_s": {"push_block": 0.78, "dungeon_escape": 0.60,
                              "planar_construction": round(0.78 * 0.449 / 0.315, 2)},
          "score_sample_s": 0.047,
-         "record_sample_s": 0.01, "visibility_record_factor": 2.2, "loop_decision_s": 0.02,
+         "record_sample_s": 0.01, "visibility_record_sample_s": 0.038, "loop_decision_s": 0.02,
          "marl_kilostep_s": {"push_block": 0.63, "dungeon_escape": 1.00,
                              "planar_construction": 1.10}}
 
@@ -136,9 +137,9 @@ def grid_cost(profile: str) -> dict:
                                               for m in models.values()) + play)
 
     def recording(specs):
-        return sum(d.episodes * d.decisions * (_COST["visibility_record_factor"]
-                                               if d.visibility else 1.0)
-                   for d in specs) * _COST["record_sample_s"]
+        return sum(d.episodes * d.decisions * (_COST["visibility_record_sample_s"]
+                                               if d.visibility else _COST["record_sample_s"])
+                   for d in specs)
 
     paper_models = loop_parts["loop"][1].values()
     grounded_models = loop_parts["loop_grounded"][1].values()

@@ -589,13 +589,15 @@ def perception_grid(profile: str) -> list[PerceptionRun]:
 GROUNDING_ABLATIONS = ("none", "true")
 #: the cells of the grounded grid that get every seed of the profile, as (dataset, target);
 #: every other cell gets the first seed. Table 2's comparison in the paper's setting (the arena
-#: fixed) turns on these: the world frame of every env, and Push Block's ego frame beside it.
-#: Every seed of every cell would cost about 47 CPU-hours of training and scoring by the
-#: measured costs (:mod:`hevbook.experiments.cost`); the grounded grids may spend 25
+#: fixed) turns on these: the world frame of Push Block and Dungeon Escape, and Push Block's ego
+#: frame beside it. Planar Construction's world frame has one seed: at seed 0 its pose head did
+#: not place the agents (a median error of 17 m), and two more seeds of a model that does not
+#: localise would take about 2.7 CPU-hours to say little more. Every seed of every cell would
+#: cost about 47 CPU-hours of training and scoring by the measured costs
+#: (:mod:`hevbook.experiments.cost`); the grounded grids may spend 25
 #: (:data:`~hevbook.experiments.cost.GROUNDED_BUDGET_CPU_HOURS`).
 GROUNDED_EVERY_SEED = (("push_block-fixed-short", "world"), ("push_block-fixed-short", "ego"),
-                       ("dungeon_escape-fixed-short", "world"),
-                       ("planar_construction-short", "world"))
+                       ("dungeon_escape-fixed-short", "world"))
 
 
 def grounded_grid(profile: str) -> list[PerceptionRun]:
@@ -609,8 +611,7 @@ def grounded_grid(profile: str) -> list[PerceptionRun]:
     * Push Block rotated, world frame (the harder row);
     * Dungeon Escape fixed, seed 0 of every frame, rotated in the world frame, then the fixed
       world frame's seeds 1 and 2;
-    * Planar Construction (also scored on held-out colours), seed 0 of every frame, then the
-      world frame's seeds 1 and 2.
+    * Planar Construction (also scored on held-out colours), seed 0 of every frame.
 
     The cells of :data:`GROUNDED_EVERY_SEED` get every seed of the profile, the others its
     first, so that the grid fits its budget.
@@ -647,7 +648,8 @@ def grounded_grid(profile: str) -> list[PerceptionRun]:
         runs += [run(name, target, first) for target in FRAMES]
         if rotated is not None:
             runs.append(run(rotated, "world", first))
-        runs += [run(name, "world", seed) for seed in more]
+        if (name, "world") in GROUNDED_EVERY_SEED:
+            runs += [run(name, "world", seed) for seed in more]
     every = [(r.dataset.name, r.target) for r in runs if r.seed != first]
     assert set(every) <= set(GROUNDED_EVERY_SEED), every  # the order above keeps the rule
     return runs
