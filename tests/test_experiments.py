@@ -155,6 +155,10 @@ def test_the_fair_table_plays_every_frame_on_one_arena_until_flat_first_row_firs
         if profile != "ci" and row.arena != "rotated":
             assert row.seeds == 5
     ablated = {r.variant for r in fair if r.variant}
+    for variant in ablated:  # the ablations get the row's first seeds
+        assert [r.seed for r in fair if r.variant == variant] == list(
+            range(min(experiments.ABLATION_SEEDS, len([r for r in fair if r.row == rows[0]
+                                                       and r.column == "world"]))))
     if any(row == experiments.ABLATION_ROW for row in rows):
         assert ablated == set(experiments.ABLATIONS)
     assert not any(r.team.row for r in experiments.grid("loop", profile))

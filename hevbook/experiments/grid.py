@@ -427,9 +427,14 @@ MARL_SETTINGS = {"ci": (("minibatch", 256),), "book": (("minibatch", 256),), "pa
 #: run trained past its nominal steps until flat keeps learning at a constant rate.
 FAIR_SETTINGS = {p: settings + (("lr_final", 3e-5),) for p, settings in MARL_SETTINGS.items()}
 #: the fair Table 3's nominal agent steps and caps per env, book profile (:data:`FAIR_ROWS`).
-FAIR_STEPS = {"push_block": 2_000_000, "dungeon_escape": 800_000, "planar_construction": 1_000_000}
-FAIR_CAPS = {"push_block": 4_000_000, "dungeon_escape": 2_000_000,
-             "planar_construction": 2_000_000}
+#: Push Block ``coop`` after its warm-up (world frame, seed 0, arena fixed, shaping 0.5): the
+#: warm-up reached the promotion's 0.8 after about 760 k agent steps, and ``coop`` was first
+#: finished soon after. Planar Construction ``few_pucks`` (world frame, seed 0): no episode
+#: finished and at most 0.06 pucks placed an episode in 283 k agent steps, so its row gets the
+#: first grid's half-million steps.
+FAIR_STEPS = {"push_block": 3_000_000, "dungeon_escape": 800_000, "planar_construction": 500_000}
+FAIR_CAPS = {"push_block": 5_000_000, "dungeon_escape": 2_000_000,
+             "planar_construction": 1_000_000}
 
 #: first episode seed of each dataset (far from the chapters' seeds and from each other). A
 #: short-episode training set starts where the dataset of its row in the first grid did (Push
@@ -713,26 +718,32 @@ class FairRow:
 
 
 _KEY_CHANNEL = (("key_signal", "channel"),)
+#: Push Block ``coop`` is learnt after a warm-up on its size-1 block alone, with the progress
+#: reward: a random team never delivers its size-2 block, and in two probes without the warm-up
+#: (world frame, seed 0, arena fixed) no team finished an episode in 0.8 M and 0.4 M agent steps
+_COOP_SHAPING = (("shaping", 0.5),)
+_COOP_WARMUP = ("coop_warmup",)
 #: the fair Table 3's rows (issue 21), per profile (:class:`FairRow`). The primary rows are in
 #: the paper's setting (the arena fixed; Planar Construction's stadium has nothing to rotate),
 #: with Dungeon Escape's has-key signal in a channel of its own in every frame
-#: (``key_signal="channel"``) and Planar Construction on ``few_pucks``, whose episodes trained
-#: teams can finish. The rotated rows are the robustness check.
+#: (``key_signal="channel"``) and Planar Construction on ``few_pucks``, whose episodes the
+#: scripted team finishes. Push Block's rotated row is the robustness check; Dungeon Escape's
+#: rotated arena is the first grid's row, every frame of it (its has-key signal drawn).
 FAIR_ROWS = {
-    "ci": (FairRow("push_block-coop-fixed", "push_block", "coop", "fixed", 2_048, 4_096, 2),
+    "ci": (FairRow("push_block-coop-fixed", "push_block", "coop", "fixed", 2_048, 4_096, 2,
+                   _COOP_SHAPING, _COOP_WARMUP),
            FairRow("dungeon_escape-fixed", "dungeon_escape", "slow_dragon", "fixed", 2_048,
                    4_096, 1, _KEY_CHANNEL)),
     "book": (FairRow("push_block-coop-fixed", "push_block", "coop", "fixed",
-                     FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 5),
+                     FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 5, _COOP_SHAPING,
+                     _COOP_WARMUP),
              FairRow("dungeon_escape-fixed", "dungeon_escape", "book", "fixed",
                      FAIR_STEPS["dungeon_escape"], FAIR_CAPS["dungeon_escape"], 5, _KEY_CHANNEL),
              FairRow("planar_construction-few_pucks", "planar_construction", "few_pucks", "none",
                      FAIR_STEPS["planar_construction"], FAIR_CAPS["planar_construction"], 5),
              FairRow("push_block-coop-rotated", "push_block", "coop", "rotated",
-                     FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 2),
-             FairRow("dungeon_escape-rotated", "dungeon_escape", "book", "rotated",
-                     FAIR_STEPS["dungeon_escape"], FAIR_CAPS["dungeon_escape"], 2,
-                     _KEY_CHANNEL)),
+                     FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 2, _COOP_SHAPING,
+                     _COOP_WARMUP)),
     "paper": (FairRow("push_block-fixed", "push_block", None, "fixed", 15_000_000, 30_000_000, 5),
               FairRow("dungeon_escape-fixed", "dungeon_escape", None, "fixed", 20_000_000,
                       40_000_000, 5, _KEY_CHANNEL),
@@ -749,8 +760,9 @@ FAIR_ROWS = {
 ABLATIONS = {"half": ("ego", (("ego_extent", 0.5),)),
              "turn": ("world", (("controller", "turn"), ("heading_marker", True))),
              "compass": ("ego", (("controller", "compass"),))}
-#: the row whose cells the ablations vary
+#: the row whose cells the ablations vary, and how many of its seeds each ablation gets
 ABLATION_ROW = "push_block-coop-fixed"
+ABLATION_SEEDS = 3
 
 
 def fair_marl_grid(profile: str) -> list[MarlRun]:
@@ -774,7 +786,8 @@ def fair_marl_grid(profile: str) -> list[MarlRun]:
             columns += [(frame, variant, extra) for variant, (frame, extra) in ABLATIONS.items()]
         seeds = s["marl_seeds"][:row.seeds]
         cells = [(seed, c) for seed in seeds for c in columns[:len(FRAMES)]]
-        cells += [(seed, c) for c in columns[len(FRAMES):] for seed in seeds]
+        cells += [(seed, c) for c in columns[len(FRAMES):]
+                  for seed in seeds[:min(row.seeds, ABLATION_SEEDS)]]
         settings = FAIR_SETTINGS[profile] + ((("curriculum", row.curriculum + (row.preset,)),)
                                              if row.curriculum else ())
         for seed, (frame, variant, extra) in cells:
