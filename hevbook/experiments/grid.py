@@ -767,9 +767,10 @@ ABLATION_SEEDS = 3
 
 def fair_marl_grid(profile: str) -> list[MarlRun]:
     """The fair Table 3's runs (:data:`FAIR_ROWS`, :data:`ABLATIONS`), in the order whose first
-    part answers the question: the first row's three frames seed by seed, then its ablations,
-    then the other rows, each seed by seed. They train with :data:`FAIR_SETTINGS` (a
-    learning-rate floor, so that the tail after the nominal steps still learns).
+    part answers the question: the first row's three frames seed by seed, then its ablations
+    (the first :data:`ABLATION_SEEDS` seeds each), then the other rows, each seed by seed. They
+    train with :data:`FAIR_SETTINGS` (a learning-rate floor, so that the tail after the nominal
+    steps still learns), and with the row's curriculum where it has one.
 
     Args:
         profile: ``"ci"``, ``"book"`` or ``"paper"``.
@@ -786,8 +787,7 @@ def fair_marl_grid(profile: str) -> list[MarlRun]:
             columns += [(frame, variant, extra) for variant, (frame, extra) in ABLATIONS.items()]
         seeds = s["marl_seeds"][:row.seeds]
         cells = [(seed, c) for seed in seeds for c in columns[:len(FRAMES)]]
-        cells += [(seed, c) for c in columns[len(FRAMES):]
-                  for seed in seeds[:min(row.seeds, ABLATION_SEEDS)]]
+        cells += [(seed, c) for c in columns[len(FRAMES):] for seed in seeds[:ABLATION_SEEDS]]
         settings = FAIR_SETTINGS[profile] + ((("curriculum", row.curriculum + (row.preset,)),)
                                              if row.curriculum else ())
         for seed, (frame, variant, extra) in cells:
