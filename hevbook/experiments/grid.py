@@ -720,7 +720,7 @@ class FairRow:
 _KEY_CHANNEL = (("key_signal", "channel"),)
 #: Push Block ``coop`` is learnt after a warm-up on its size-1 block alone, with the progress
 #: reward: a random team never delivers its size-2 block, and in two probes without the warm-up
-#: (world frame, seed 0, arena fixed) no team finished an episode in 0.8 M and 0.4 M agent steps
+#: (world frame, seed 0, arena fixed) no team finished an episode in 0.83 M and 0.46 M agent steps
 _COOP_SHAPING = (("shaping", 0.5),)
 _COOP_WARMUP = ("coop_warmup",)
 #: the fair Table 3's rows (issue 21), per profile (:class:`FairRow`). The primary rows are in
