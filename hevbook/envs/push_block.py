@@ -141,13 +141,15 @@ PRESETS = {
     "tiny": {"arena_size": 12.0, "goal_depth": 3.0, "n_agents": 2, "block_counts": (1, 0, 0),
              "max_steps": 50, "block_goal_gap": 1.0},
     # A task that needs cooperation, for Table 3 (issue 21): 3 agents, a size-2 block (two of
-    # them must push it together) and a size-1 block, both at most 2.5 from the goal, in a
+    # them must push it together) and a size-1 block, both at most 1 from the goal, in a
     # 15 x 15 arena (the smallest that fits five objects' spawn clearances), 150 decisions.
-    # The scripted team finishes it (arena fixed, seeds 0-29): 30 of 30 in 60.5 decisions on
-    # average with the compass controller, 28 of 30 in 97.2 with the turning one, whatever
-    # the frame; a random team delivered no block in 30 episodes.
+    # The scripted team finishes it (arena fixed, seeds 0-29): 30 of 30 in 46.0 decisions on
+    # average with the compass controller, 26 of 30 in 86.8 with the turning one; a random team
+    # finished none of 60. With the blocks at most 2.5 from the goal, a world-frame team after
+    # the warm-up below (seed 0, shaping 0.5) reached a training success of 0.26 in 3 M agent
+    # steps; at most 1 from it, 0.27 in 1.2 M.
     "coop": {"arena_size": 15.0, "goal_depth": 3.0, "n_agents": 3, "block_counts": (1, 1, 0),
-             "max_steps": 150, "block_goal_gap": 2.5},
+             "max_steps": 150, "block_goal_gap": 1.0},
     # The warm-up stage of ``coop``'s curriculum: the same arena and team with its size-1 block
     # alone, at most 1 from the goal. A random team delivers no size-2 block in ``coop`` (0 of
     # 60 episodes, arena fixed) and so gives a learner nothing to start from; here it finishes

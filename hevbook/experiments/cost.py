@@ -21,7 +21,9 @@ from .grid import (MarlRun, PerceptionRun, _preset_options, datasets, fair_marl_
 #: the leaner MA-POCA update (2026-12-18): the grid's seed-0 world-frame config of each env
 #: trained for 65,536 agent steps, two runs at a time on the idle machine, the first update left
 #: out (Push Block ``tiny`` 0.63, its ego frame 0.65; Dungeon Escape ``book`` 1.00; Planar
-#: Construction ``book`` 1.10; before them the grid's own runs took 0.94, 1.21 and 1.24).
+#: Construction ``book`` 1.10; before them the grid's own runs took 0.94, 1.21 and 1.24). Push
+#: Block ``coop`` (three agents; the fair Table 3) has its own: 0.76, a 3 M-step probe after
+#: its warm-up, world frame, beside one to three other runs (2026-12-24: 2,270 CPU-s).
 #: Recording and closed-loop costs count every episode to its limit: an upper bound.
 #: A sample recorded with visibility and occlusion costs ``visibility_record_sample_s``: the
 #: grid's own recording of ``push_block-fixed-short`` took 777 s for its 20,000 samples and 142 s
@@ -45,7 +47,7 @@ _COST = {"perception_step_s": {"push_block": 0.315, "dungeon_escape": 0.315,
          "score_sample_s": 0.047,
          "record_sample_s": 0.01, "visibility_record_sample_s": 0.038, "loop_decision_s": 0.02,
          "marl_kilostep_s": {"push_block": 0.63, "dungeon_escape": 1.00,
-                             "planar_construction": 1.10}}
+                             "planar_construction": 1.10, "push_block-coop": 0.76}}
 
 
 def training_cost(run) -> float:
@@ -66,7 +68,8 @@ def training_cost(run) -> float:
             return run.steps * _COST["grounded_step_s"][run.dataset.env]
         return run.steps * _COST["perception_step_s"][run.dataset.env]
     if isinstance(run, MarlRun):
-        return run.steps / 1000 * _COST["marl_kilostep_s"][run.env]
+        per = _COST["marl_kilostep_s"]
+        return run.steps / 1000 * per.get(f"{run.env}-{run.preset}", per[run.env])
     raise ValueError(f"training_cost needs a PerceptionRun or a MarlRun, got {run!r}")
 
 
