@@ -433,6 +433,7 @@ FAIR_SETTINGS = {p: settings + (("lr_final", 3e-5),) for p, settings in MARL_SET
 #: finished and at most 0.06 pucks placed an episode in 283 k agent steps, so its row gets the
 #: first grid's half-million steps.
 FAIR_STEPS = {"push_block": 2_000_000, "dungeon_escape": 800_000, "planar_construction": 500_000}
+#: the fair Table 3's caps per env, book profile: the most agent steps a run trains
 FAIR_CAPS = {"push_block": 4_000_000, "dungeon_escape": 2_000_000,
              "planar_construction": 1_000_000}
 
@@ -760,8 +761,9 @@ FAIR_ROWS = {
 ABLATIONS = {"half": ("ego", (("ego_extent", 0.5),)),
              "turn": ("world", (("controller", "turn"), ("heading_marker", True))),
              "compass": ("ego", (("controller", "compass"),))}
-#: the row whose cells the ablations vary, and how many of its seeds each ablation gets
+#: the row whose cells the ablations vary
 ABLATION_ROW = "push_block-coop-fixed"
+#: how many of that row's seeds each ablation gets (its first ones)
 ABLATION_SEEDS = 3
 
 
