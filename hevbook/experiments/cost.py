@@ -55,7 +55,8 @@ def training_cost(run) -> float:
     other run on this project's 2-core machine), from the measured costs in ``_COST``.
 
     Args:
-        run: a :class:`PerceptionRun` or :class:`MarlRun`.
+        run: a :class:`~hevbook.experiments.grid.PerceptionRun` or
+            :class:`~hevbook.experiments.grid.MarlRun`.
 
     Returns:
         Seconds.
@@ -79,7 +80,7 @@ def scoring_cost(run: PerceptionRun) -> float:
     set (the first grid's, scored on its validation split during training).
 
     Args:
-        run: a :class:`PerceptionRun`.
+        run: a :class:`~hevbook.experiments.grid.PerceptionRun`.
 
     Returns:
         Seconds.
@@ -99,7 +100,8 @@ def scoring_cost(run: PerceptionRun) -> float:
 BOOK_BUDGET_CPU_HOURS = 20.0
 #: the CPU-hours issue 20 allows the grounded grid's new runs (training and recording).
 GROUNDED_BUDGET_CPU_HOURS = 25.0
-#: the CPU-hours issue 21 allows the fair Table 3's runs (:func:`fair_marl_grid`).
+#: the CPU-hours issue 21 allows the fair Table 3's runs
+#: (:func:`~hevbook.experiments.grid.fair_marl_grid`).
 FAIR_BUDGET_CPU_HOURS = 25.0
 
 
@@ -113,13 +115,14 @@ def grid_cost(profile: str) -> dict:
     Returns:
         ``{"runs": {kind: n}, "cpu_hours": {part: hours}, "total_cpu_hours"}`` (``runs``'s
         ``perception`` counts both perception grids, ``grounded`` the second); the parts are
-        ``perception`` (the first grid), ``grounded`` (:func:`grounded_grid`: training,
-        scoring and its datasets' recording), ``loop`` (the closed loop on the paper variant's
-        maps: its models and its play), ``loop_grounded`` (the same teams on the grounded
-        models' maps: those models, their scoring and recordings, and the play; counted apart,
-        as ``grounded`` is, being issue 20's), ``marl`` (the first Table 3), ``marl_fair``
-        (:func:`fair_marl_grid` at its nominal steps; issue 21's) and ``datasets`` (every
-        other recording). ``runs`` also counts ``loop``, ``loop_grounded`` and ``marl_fair``
+        ``perception`` (the first grid), ``grounded``
+        (:func:`~hevbook.experiments.grid.grounded_grid`: training, scoring and its datasets'
+        recording), ``loop`` (the closed loop on the paper variant's maps: its models and its
+        play), ``loop_grounded`` (the same teams on the grounded models' maps: those models,
+        their scoring and recordings, and the play; counted apart, as ``grounded`` is, being
+        issue 20's), ``marl`` (the first Table 3), ``marl_fair``
+        (:func:`~hevbook.experiments.grid.fair_marl_grid` at its nominal steps; issue 21's) and
+        ``datasets`` (every other recording). ``runs`` also counts ``loop``, ``loop_grounded`` and ``marl_fair``
         runs (``marl`` counts both MARL grids). ``marl_fair_at_cap_cpu_hours`` is the fair
         grid's cost if every run went to its cap: the bound on it.
     """
