@@ -154,7 +154,7 @@ PRESETS = {
     # alone, at most 1 from the goal. A random team delivers no size-2 block in ``coop`` (0 of
     # 60 episodes, arena fixed) and so gives a learner nothing to start from; here it finishes
     # 3 of 100, about as often as in ``tiny`` (2 of 60). With it (and shaping=0.5) a world-frame
-    # team (seed 0, arena fixed) was promoted to ``coop`` after about 760 k agent steps.
+    # team (seed 0, arena fixed) was promoted to ``coop`` after 691 k agent steps.
     "coop_warmup": {"arena_size": 15.0, "goal_depth": 3.0, "n_agents": 3,
                     "block_counts": (1, 0, 0), "max_steps": 150, "block_goal_gap": 1.0},
 }

@@ -428,7 +428,7 @@ MARL_SETTINGS = {"ci": (("minibatch", 256),), "book": (("minibatch", 256),), "pa
 FAIR_SETTINGS = {p: settings + (("lr_final", 3e-5),) for p, settings in MARL_SETTINGS.items()}
 #: the fair Table 3's nominal agent steps and caps per env, book profile (:data:`FAIR_ROWS`).
 #: Push Block ``coop`` after its warm-up (world frame, seed 0, arena fixed, shaping 0.5): the
-#: warm-up reached the promotion's 0.8 after about 700 k agent steps, and ``coop`` a training
+#: warm-up reached the promotion's 0.8 after 691 k agent steps, and ``coop`` a training
 #: success of 0.27 by 1.2 M. Planar Construction ``few_pucks`` (world frame, seed 0): no episode
 #: finished and at most 0.06 pucks placed an episode in 283 k agent steps, so its row gets the
 #: first grid's half-million steps.
