@@ -59,6 +59,29 @@ def test_steps_to_success_is_the_first_update_at_the_threshold():
             steps_to_success(rows, bad)
 
 
+def test_steps_to_success_skips_rows_over_too_few_episodes_of_their_stage():
+    # a stage's first update: one lucky episode reads as success 1
+    rows = [{"agent_steps": 100 * (i + 1), "success": s, "stage_episodes": e}
+            for i, (s, e) in enumerate([(1.0, 1), (0.3, 40), (0.6, 90), (0.6, 120)])]
+    assert steps_to_success(rows, 0.5) == 100
+    assert steps_to_success(rows, 0.5, min_episodes=100) == 400
+    assert steps_to_success(rows, 0.8, min_episodes=100) is None
+    with pytest.raises(ValueError, match="stage_episodes"):
+        steps_to_success([{"agent_steps": 1, "success": 1.0}], 0.5, min_episodes=100)
+    with pytest.raises(ValueError, match="min_episodes must be"):
+        steps_to_success(rows, 0.5, min_episodes=-1)
+
+
+def test_a_runs_log_rows_count_the_episodes_of_their_own_stage():
+    from hevbook.experiments.runner import _log_rows
+
+    log = {"agent_steps": [10, 20, 30, 40], "success": [0.5, 0.9, 1.0, 0.4],
+           "stage": [0, 0, 1, 1], "episodes": [50, 120, 121, 180]}
+    rows = _log_rows(log, 2)
+    assert [r["agent_steps"] for r in rows] == [30, 40]
+    assert [r["stage_episodes"] for r in rows] == [1, 60]
+
+
 @pytest.mark.parametrize("bad, match", [
     (dict(window=0.0), "window must be a number"), (dict(window=1.0), "window must be below 1"),
     (dict(tolerance=-0.1), "tolerance must be"), (dict(solved=1.5), "solved must be"),

@@ -191,3 +191,28 @@ def test_the_fair_table_is_told_apart_with_its_speed_caps_and_ablations():
     # before any fair run: nothing to tell, and no error
     empty = findings.fair_marl_findings({"rows": {}, "claim": "inconclusive", "runs": 0})
     assert empty["found"] == [] and empty["verdict"] == "inconclusive"
+
+
+def test_the_intro_leads_table3_with_the_fair_verdict_once_a_primary_row_has_runs():
+    from pathlib import Path
+
+    from hevbook.experiments import tables
+
+    root = Path(__file__).resolve().parents[1] / "results" / "experiments" / "book"
+    summaries = findings.read_summaries(str(root))
+    results = []
+    for seed in range(5):
+        results += [_fair_result("world", seed, [40 + seed, 42]),
+                    _fair_result("ego", seed, [60 + seed, 62]),
+                    _fair_result("ego_forward", seed, [61, 63 + seed])]
+    fair = tables.marl_table(results)["fair"]
+    with_fair = {**summaries, "marl": {**summaries["marl"], "fair": fair}}
+    text = findings.findings_markdown(with_fair)
+    table3 = next(p for p in text.split("\n\n") if p.startswith("**Table 3"))
+    assert table3.startswith("**Table 3, multi-agent training: reproduced** (the fair table")
+    assert f"read {summaries['marl']['claim']}:" in table3  # the first grid's, after it
+    # with no fair run, the first grid's verdict leads
+    without = {**summaries, "marl": {**summaries["marl"], "fair": tables.marl_table([])["fair"]}}
+    lead = next(p for p in findings.findings_markdown(without).split("\n\n")
+                if p.startswith("**Table 3"))
+    assert lead.startswith(f"**Table 3, multi-agent training: {summaries['marl']['claim']}.**")

@@ -376,16 +376,33 @@ def findings_markdown(summaries: dict[str, dict]) -> str:
         summaries: from :func:`read_summaries`.
 
     Returns:
-        Markdown: a paragraph each for Table 2, Table 3 and the closed loop.
+        Markdown: a paragraph each for Table 2, Table 3 and the closed loop. Table 3's
+        paragraph leads with the fair table's verdict (:func:`fair_marl_findings`) once one of
+        its primary rows has finished runs, and tells the first grid's after it; before that,
+        the first grid's alone.
     """
     perception = perception_findings(summaries["perception"])
     marl = marl_findings(summaries["marl"])
     loop = loop_findings(summaries["loop"])
+    fair = fair_marl_findings(summaries["marl"])
+    primary = [r for r in (summaries["marl"].get("fair") or {}).get("rows", {}).values()
+               if r["verdict"] is not None and r["arena"] != "rotated"]
+    if primary:
+        # the fair table answers the paper's question; the first grid is told after it
+        runs = summaries["marl"]["fair"]["runs"]
+        table3 = (f"**Table 3, multi-agent training: {fair['verdict']}** (the fair table: every "
+                  "frame on the paper's fixed arena, teams trained until their training success "
+                  f"is flat; {runs} runs so far). The paper: {marl['paper']}. Here: "
+                  + " ".join(fair["found"] + fair["speed"] + fair["ablations"])
+                  + f" The first grid, which rotated the arena and stopped every team at a fixed "
+                  f"budget, read {marl['verdict']}: " + " ".join(marl["found"]))
+    else:
+        table3 = (f"**Table 3, multi-agent training: {marl['verdict']}.** The paper: "
+                  f"{marl['paper']}. Here, over several seeds and on smaller presets of the "
+                  "tasks. " + " ".join(marl["found"]))
     return "\n\n".join([
         f"**Table 2, perception: {perception['verdict']}.** The paper: {perception['paper']}. "
         "Here, over several seeds. " + " ".join(perception["found"]),
-        f"**Table 3, multi-agent training: {marl['verdict']}.** The paper: {marl['paper']}. "
-        "Here, over several seeds and on smaller presets of the tasks. "
-        + " ".join(marl["found"]),
+        table3,
         "**The closed loop, which the paper did not measure.** " + " ".join(loop["found"]),
     ]) + "\n"

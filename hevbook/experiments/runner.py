@@ -555,14 +555,21 @@ SPEED_THRESHOLDS = (0.5, 0.8)
 
 
 def _log_rows(log: dict, stages: int) -> list[dict]:
-    """A run's log columns as rows of ``agent_steps`` and ``success``, those of the last of its
-    ``stages`` curriculum stages (:func:`~hevbook.marl.poca.final_stage_rows`)."""
+    """A run's log columns as rows of ``agent_steps``, ``success`` and ``stage_episodes`` (the
+    episodes finished in the row's stage so far), those of the last of its ``stages``
+    curriculum stages (:func:`~hevbook.marl.poca.final_stage_rows`)."""
     from ..marl.poca import final_stage_rows
 
     steps = log.get("agent_steps", ())
     stage = log["stage"] if "stage" in log else [0] * len(steps)
-    rows = [{"agent_steps": float(a), "success": float(s), "stage": int(k)}
-            for a, s, k in zip(steps, log.get("success", ()), stage)]
+    episodes = log["episodes"] if "episodes" in log else [0] * len(steps)
+    rows, before, last = [], 0, (None, 0)
+    for a, s, k, e in zip(steps, log.get("success", ()), stage, episodes):
+        if last[0] is not None and int(k) != last[0]:
+            before = last[1]  # the episodes of the stages before this one
+        rows.append({"agent_steps": float(a), "success": float(s), "stage": int(k),
+                     "stage_episodes": int(e) - before})
+        last = (int(k), int(e))
     return final_stage_rows(rows, stages)
 
 
@@ -571,6 +578,7 @@ def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
 
     from ..marl.convergence import ConvergenceRule, steps_to_success
     from ..marl.evaluate import EVAL_SEED, evaluate_policy_factory, load_team
+    from ..marl.poca import POCAConfig
     from ..marl.plots import read_log
 
     make, spec = load_team(out)
@@ -588,7 +596,8 @@ def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
         rows = _log_rows(log, len(dict(run.settings).get("curriculum", ())) or 1)
         train["convergence"] = _plain(ConvergenceRule().check(rows))
         train["capped"] = not train["convergence"]["converged"]
-        train["steps_to_success"] = {f"{t:g}": steps_to_success(rows, t)
+        window = dict(run.settings).get("promote_window", POCAConfig.promote_window)
+        train["steps_to_success"] = {f"{t:g}": steps_to_success(rows, t, min_episodes=window)
                                      for t in SPEED_THRESHOLDS}
     result = dict(_header(run, command), limit=env.max_steps, summary=evaluation["summary"],
                   episodes=episodes, eval_seed=EVAL_SEED, train=train,

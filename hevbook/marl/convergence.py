@@ -10,7 +10,7 @@ compares how fast the frames learn instead. This module separates the two:
   :func:`~hevbook.marl.poca.train_poca` trains on past its nominal steps, at the schedule's
   final values (a constant tail), until the rule holds or a cap is reached.
 * :func:`steps_to_success` is the learning speed: the agent steps at which the training success
-  first reaches a threshold.
+  first reaches a threshold, over a full window of episodes.
 
 Both read the rows of a run's ``log.csv`` (one per update: ``agent_steps`` and ``success``, the
 success rate of the last finished episodes).
@@ -99,24 +99,42 @@ class ConvergenceRule:
         return out
 
 
-def steps_to_success(rows: list[dict], threshold: float) -> int | None:
+def steps_to_success(rows: list[dict], threshold: float, min_episodes: int = 0) -> int | None:
     """The learning speed: the agent steps of the first update whose training success reaches
-    ``threshold``.
+    ``threshold``, over a full window of episodes.
+
+    A row's success is the mean over the last finished episodes of its stage, up to the
+    trainer's window of them (``promote_window``). Just after a run starts, or moves on to a
+    curriculum stage, that mean holds only a few episodes, and one lucky episode reads as a
+    success of 1. ``min_episodes`` skips those rows.
 
     Args:
-        rows: log rows in order, each with ``agent_steps`` and ``success``.
+        rows: log rows in order, each with ``agent_steps`` and ``success``; with
+            ``min_episodes``, also ``stage_episodes``, the episodes finished in the row's stage
+            so far.
         threshold: a success rate in (0, 1].
+        min_episodes: the fewest episodes of the stage a row's success must be over to count
+            (0: every row counts).
 
     Returns:
         The agent steps, or ``None`` when the run never reached it.
 
     Raises:
-        ValueError: for a threshold outside (0, 1].
+        ValueError: for a threshold outside (0, 1], a negative ``min_episodes``, or rows
+            without ``stage_episodes`` when ``min_episodes`` is set.
     """
     if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) \
             or not 0.0 < threshold <= 1.0:
         raise ValueError(f"threshold must be a success rate in (0, 1], got {threshold!r}")
+    if isinstance(min_episodes, bool) or not isinstance(min_episodes, int) or min_episodes < 0:
+        raise ValueError(f"min_episodes must be an integer of at least 0, got {min_episodes!r}")
     for row in rows:
+        if min_episodes:
+            if "stage_episodes" not in row:
+                raise ValueError("min_episodes needs each row's stage_episodes; row at "
+                                 f"{row.get('agent_steps')} agent steps has none")
+            if row["stage_episodes"] < min_episodes:
+                continue
         if _finite(row.get("success")) and float(row["success"]) >= threshold:
             return int(row["agent_steps"])
     return None
