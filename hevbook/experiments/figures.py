@@ -126,7 +126,9 @@ def prediction_example_figure(name: str, examples: dict, scene: int | None = Non
 
 def marl_row_figure(table: dict, name: str, curves: dict[str, list[dict]]):
     """One Table 3 row: the success rate while training (IQM over seeds with its band) beside
-    the evaluation episode lengths (IQM and 95 % interval), one colour per frame.
+    the evaluation episode lengths (IQM and 95 % interval), one colour per frame. Where the
+    runs train on a curriculum, a marker above the curves shows where each run moved on to its
+    last stage (whose success then starts again from its first episodes).
 
     Args:
         table: from :func:`~hevbook.experiments.tables.marl_table`.
@@ -156,12 +158,20 @@ def marl_row_figure(table: dict, name: str, curves: dict[str, list[dict]]):
     from matplotlib.ticker import EngFormatter
 
     plot_learning_curves(groups, key="success", ax=left, ylabel="success rate")
+    moved = False
+    for line, c in zip(left.get_lines(), columns):  # a curriculum: where each run moved on
+        steps = [curve["agent_steps"][curve["stage"] == np.nanmax(curve["stage"])][0]
+                 for curve in curves[c] if "stage" in curve and np.nanmax(curve["stage"]) > 0]
+        if steps:
+            left.plot(steps, [1.05] * len(steps), "v", color=line.get_color(), ms=5, ls="")
+            moved = True
     handles, labels = left.get_legend_handles_labels()
     left.get_legend().remove()  # one legend for both panels, below them
     fig.legend(handles, labels, loc="lower center", ncol=len(labels), frameon=False)
     left.xaxis.set_major_formatter(EngFormatter(sep=""))  # 200k, not 200000
     left.set_ylim(-0.03, 1.1)
-    left.set_title(f"{name} ({row['preset']}): training")
+    left.set_title(f"{name} ({row['preset']}): training"
+                   + ("\n(\u25bc: a run moves on to its last stage)" if moved else ""))
     plot_intervals({column_title(c): row["cells"][c]["length"]["runs"] for c in columns}, ax=right,
                    xlabel=f"episode length (limit {row['limit']})")
     right.set_title("evaluation")

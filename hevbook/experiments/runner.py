@@ -467,10 +467,12 @@ def write_missing_examples(profile: str, work_dir: str, results_dir: str,
 
 
 def _curve(log: dict, points: int = 100) -> dict:
-    """A learning curve thinned to about ``points`` rows, for the results file."""
+    """A learning curve thinned to about ``points`` rows, for the results file (with each
+    row's curriculum ``stage`` where the run has one)."""
     import numpy as np
 
-    keys = [k for k in ("agent_steps", "success", "length", "return", "delivered") if k in log]
+    keys = [k for k in ("agent_steps", "stage", "success", "length", "return", "delivered")
+            if k in log]
     n = len(log["agent_steps"]) if "agent_steps" in log else 0
     if n == 0:
         return {k: [] for k in keys}
