@@ -49,6 +49,16 @@ def test_a_solved_run_converges_whatever_its_slope_and_too_few_updates_never_do(
     assert not nothing["converged"] and nothing["window_rows"] == 0
 
 
+def test_the_default_rule_waits_for_a_plateau_of_two_fifths_of_the_run():
+    # climbing for 80 % of the run, then level for its last fifth: a fifth-long window calls
+    # it flat, the default (40 %) sees the climb in its first half
+    success = np.concatenate([np.linspace(0.3, 0.6, 80), np.full(20, 0.6)])
+    assert ConvergenceRule(window=0.2).check(_rows(success))["converged"]
+    default = ConvergenceRule().check(_rows(success))
+    assert ConvergenceRule().window == 0.4
+    assert not default["converged"] and default["why"] == "rising" and default["change"] > 0.05
+
+
 def test_steps_to_success_is_the_first_update_at_the_threshold():
     rows = _rows([math.nan, 0.1, 0.4, 0.55, 0.3, 0.8])
     assert steps_to_success(rows, 0.5) == 400

@@ -38,7 +38,11 @@ class ConvergenceRule:
         min_rows: the fewest updates in the window for a fit; fewer never converge.
     """
 
-    window: float = 0.2
+    # the last 40 %, not a fifth: each row's success is the mean of the last 100 episodes
+    # (sd about 0.05), and a line over a fifth of a Push Block coop run swung between +0.035
+    # and +0.22 while the team climbed from 0.34 to 0.59 (book/design_notes, "training until
+    # flat"); checked after every update, it let two rising runs stop at its first dip
+    window: float = 0.4
     tolerance: float = 0.02
     solved: float = 0.95
     min_rows: int = 5
