@@ -127,6 +127,13 @@ def test_a_run_trains_past_its_steps_until_the_rule_or_the_cap(tmp_path):
     with pytest.raises(ValueError, match="another convergence rule"):
         train_poca(config, 40, out, resume=True, progress=False, convergence=always,
                    max_agent_steps=160)
+    # unless it is told to adopt the new one: a run the old rule stopped trains on under it
+    flat = str(tmp_path / "flat")
+    stricter = ConvergenceRule(window=0.5, min_rows=10_000)  # never enough updates to fit
+    row = train_poca(short, 40, flat, resume=True, progress=False, convergence=stricter,
+                     max_agent_steps=160, replace_rule=True)
+    assert row["agent_steps"] == 160 and not row["convergence"]["converged"]
+    assert json.loads(open(os.path.join(flat, "convergence.json")).read())["min_rows"] == 10_000
     with pytest.raises(ValueError, match="max_agent_steps must be an integer of at least"):
         train_poca(config, 40, str(tmp_path / "x"), progress=False, convergence=never,
                    max_agent_steps=20)

@@ -530,8 +530,11 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
 
             shutil.rmtree(out)
         rule = ConvergenceRule() if run.cap is not None else None
+        # the grid's rule judges every run of the grid: one saved under an earlier rule adopts
+        # it (train_poca says so) and trains on if the new rule does not hold yet
         row = train_poca(config, run.steps, out, resume=resume, progress=progress,
-                         checkpoint_every=10, convergence=rule, max_agent_steps=run.cap)
+                         checkpoint_every=10, convergence=rule, max_agent_steps=run.cap,
+                         replace_rule=True)
         if row.get("agent_steps", 0) < run.steps:
             raise RuntimeError(f"{run.id}: training stopped at {row.get('agent_steps')} "
                                f"agent steps")
@@ -596,6 +599,7 @@ def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
              "threads": threads, "curve": _curve(log)}
     if run.cap is not None:  # trained until flat: whether it got there, and how fast it learnt
         rows = _log_rows(log, len(dict(run.settings).get("curriculum", ())) or 1)
+        train["rule"] = json.loads(ConvergenceRule().to_json())
         train["convergence"] = _plain(ConvergenceRule().check(rows))
         train["capped"] = not train["convergence"]["converged"]
         window = dict(run.settings).get("promote_window", POCAConfig.promote_window)

@@ -1231,7 +1231,7 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
                progress: bool = True, checkpoint_every: int = 10,
                on_update: Callable[[dict], None] | None = None,
                convergence: ConvergenceRule | None = None,
-               max_agent_steps: int | None = None) -> dict:
+               max_agent_steps: int | None = None, replace_rule: bool = False) -> dict:
     """Train MA-POCA until ``total_agent_steps`` agent steps, checkpointing into ``out``; with
     a ``convergence`` rule, on past them until the training success is flat or
     ``max_agent_steps`` is reached.
@@ -1263,6 +1263,9 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
         convergence: train on past ``total_agent_steps`` until this rule holds
             (:class:`~hevbook.marl.convergence.ConvergenceRule`); ``None``: stop there.
         max_agent_steps: with ``convergence``, the cap (at least ``total_agent_steps``).
+        replace_rule: on ``resume``, a run saved with another convergence rule adopts
+            ``convergence`` (and says so) instead of refusing; a run the old rule stopped goes
+            on until the new one holds or the cap.
 
     Returns:
         The last log row; with ``convergence``, also ``"convergence"``: the rule's
@@ -1271,7 +1274,8 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
 
     Raises:
         ValueError: bad arguments, a non-empty ``out`` without ``resume``, or a ``resume``
-            whose saved config (other than in ``threads``) or convergence rule differs.
+            whose saved config (other than in ``threads``) or, without ``replace_rule``,
+            convergence rule differs.
     """
     from tqdm import tqdm
 
@@ -1316,8 +1320,12 @@ def train_poca(config: POCAConfig, total_agent_steps: int, out: str, resume: boo
     if state is not None:
         saved_rule = open(rule_path).read() if os.path.exists(rule_path) else None
         if saved_rule != rule_text:
-            raise ValueError(f"--resume with another convergence rule than the run in {out!r}: "
-                             f"{saved_rule} (saved), {rule_text} (given)")
+            if not (replace_rule and saved_rule is not None and rule_text is not None):
+                raise ValueError(f"--resume with another convergence rule than the run in "
+                                 f"{out!r}: {saved_rule} (saved), {rule_text} (given); "
+                                 "replace_rule=True adopts the given one")
+            print(f"train_poca: {out}: the convergence rule {saved_rule} is replaced by "
+                  f"{rule_text}; the run goes on until the new rule holds or its cap")
     write_atomic(os.path.join(out, CONFIG), lambda f: f.write(config.to_json().encode()))
     if rule_text is not None:
         write_atomic(rule_path, lambda f: f.write(rule_text.encode()))
