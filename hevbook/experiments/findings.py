@@ -182,6 +182,13 @@ def _frame_sentences(rows: dict) -> tuple[list[str], list[str], list[str]]:
             continue
         others = [(f, f"{lengths[f]['iqm']:.1f}") for f in FRAMES if f in lengths and f != "world"]
         text = _against(f"{lengths['world']['iqm']:.1f}", others)
+        need = row.get("min_seeds", 1)  # marl_table says; a row built by hand may not
+        few = {f: c["n"] for f, c in lengths.items() if c["n"] < need}
+        if few:  # an interval of one or two runs says nothing: no comparison yet
+            seeds = _and([f"{FRAME_TITLES[f]} {n}" for f, n in few.items()])
+            found.append(f"On {title}, too few seeds have finished to compare ({text} decisions "
+                         f"so far; seeds: {seeds}, of the {need} a verdict needs).")
+            continue
         faster = [FRAME_TITLES[f] for f in FRAMES if f in lengths and f != "world"
                   and _better(lengths[f], lengths["world"], higher_is_better=False)]
         if row["verdict"] == "reproduced":

@@ -536,6 +536,7 @@ def _marl_rows(results: list[dict]) -> dict:
                       if compared else None)
         row["p_world_better"] = {f: _p_improvement(length.get("world"), length.get(f), False)
                                  for f in FRAMES if f != "world"}
+        row["min_seeds"] = MIN_SEEDS  # the seeds a cell needs before the row is compared
         row["paper"] = PAPER_TABLE3.get(row["env"])
     return rows
 
@@ -761,16 +762,20 @@ def fair_markdown(fair: dict) -> str:
     lines = ["Fair Table 3 (every frame on the same arena, teams trained until their training "
              "success is flat or their cap):", ""]
     lines += _marl_rows_markdown(fair["rows"])
-    lines += ["", "| row | column | seeds capped | agent steps trained | agent steps to "
-              "training success 0.5 (seeds that got there) | to 0.8 |", "|---" * 6 + "|"]
+    lines += ["", "| row | column | capped (seeds) | thousands of agent steps trained | "
+              "thousands of agent steps to a training success of 0.5 (seeds that got there) | "
+              "to 0.8 |", "|---" * 6 + "|"]
     for name, row in fair["rows"].items():
         for column, cell in row["cells"].items():
-            speed = [f"{_fmt(s['agent_steps'], 1e-3, 0)} k ({s['reached']}/{s['of']})"
+            speed = [f"{_fmt(s['agent_steps'], 1e-3, 0)} ({s['reached']}/{s['of']})"
                      if s["agent_steps"] else f"- (0/{s['of']})"
                      for s in cell["steps_to_success"].values()]
-            capped = ", ".join(map(str, cell["capped"])) or "none"
+            capped = (f"{len(cell['capped'])} of {len(cell['seeds'])} (seed"
+                      f"{'s' if len(cell['capped']) > 1 else ''} "
+                      f"{', '.join(map(str, cell['capped']))})" if cell["capped"] else
+                      f"0 of {len(cell['seeds'])}")
             lines.append(f"| {name} | {column} | {capped} | "
-                         f"{_fmt(cell['agent_steps'], 1e-3, 0)} k | " + " | ".join(speed)
+                         f"{_fmt(cell['agent_steps'], 1e-3, 0)} | " + " | ".join(speed)
                          + " |")
     lines += ["", f"Claim on the primary rows (arena fixed): **{fair['claim']}**; on the "
               f"rotated rows: **{fair['robustness']}**.", ""]
