@@ -433,8 +433,13 @@ FAIR_SETTINGS = {p: settings + (("lr_final", 3e-5),) for p, settings in MARL_SET
 #: finished and at most 0.06 pucks placed an episode in 283 k agent steps, so its row gets the
 #: first grid's half-million steps.
 FAIR_STEPS = {"push_block": 2_000_000, "dungeon_escape": 800_000, "planar_construction": 500_000}
-#: the fair Table 3's caps per env, book profile: the most agent steps a run trains
-FAIR_CAPS = {"push_block": 4_000_000, "dungeon_escape": 2_000_000,
+#: the fair Table 3's caps per env, book profile: the most agent steps a run trains. Push
+#: Block's was 4 M at first: there the first two world-centric teams and one ego-forward team
+#: were all still climbing (a training success of 0.63 to 0.88, +0.10 to +0.19 over the last
+#: 40 % of the run), while both ego-centric teams had reached 0.8 by 0.46 M and were done at
+#: their nominal 2 M. A cap that stops only the slower frame compares it unfinished, so the cap
+#: is 8 M, and a cell that still reaches it says so.
+FAIR_CAPS = {"push_block": 8_000_000, "dungeon_escape": 2_000_000,
              "planar_construction": 1_000_000}
 
 #: first episode seed of each dataset (far from the chapters' seeds and from each other). A
