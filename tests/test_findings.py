@@ -161,6 +161,8 @@ def _fair_result(frame, seed, lengths, variant="", arena="fixed", capped=False, 
             "episodes": {"length": lengths, "success": [True] * len(lengths)},
             "train": {"seconds": 30.0, "agent_steps": 4000 if capped else 2000,
                       "capped": capped,
+                      "convergence": {"success": 0.6 if capped else 0.99,
+                                      "change": 0.1 if capped else 0.0},
                       "steps_to_success": {"0.5": 1500 + 100 * seed if reached else None,
                                            "0.8": None}}}
 
@@ -183,6 +185,9 @@ def test_the_fair_table_is_told_apart_with_its_speed_caps_and_ablations():
                                        "the 1 primary rows")
     assert told["capped"] == [("push_block-coop-fixed", "ego", [3])]
     assert any("seeds 3" in f or "seed 3" in f for f in told["found"])
+    # how far the capped teams still had to go, from their curves
+    assert any("ended at a training success of 0.60 [0.60, 0.60], the fitted line still "
+               "changing by 0.10" in f for f in told["found"])
     (speed,) = told["speed"]
     assert "ego-forward" in speed and "(2 of 5 seeds)" in speed
     half, turn = told["ablations"]

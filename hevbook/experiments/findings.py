@@ -285,10 +285,15 @@ def fair_marl_findings(table: dict) -> dict:
     capped = [(name, column, cell["capped"]) for name, row in rows.items()
               for column, cell in row["cells"].items() if cell.get("capped")]
     for name, column, seeds in capped:
-        found.append(f"On {_row_title(rows[name])}, the {column} teams of seed"
+        end = rows[name]["cells"][column].get("capped_end", {})
+        climb = (f" (they ended at a training success of "
+                 f"{interval_text(end['success'], digits=2)}, the fitted line still changing by "
+                 f"{interval_text(end['change'], digits=2)} across the rule's window)"
+                 if {"success", "change"} <= set(end) else "")
+        found.append(f"On {_row_title(rows[name])}, the {column_title(column)} teams of seed"
                      f"{'s' if len(seeds) > 1 else ''} {_and(map(str, seeds))} reached their "
                      f"cap ({rows[name]['cap']:,} agent steps) before their training success "
-                     "went flat: those cells compare teams that were still learning.")
+                     f"went flat{climb}: those cells compare teams that were still learning.")
     speed = []
     for name, row in rows.items():
         parts = []

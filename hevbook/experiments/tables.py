@@ -469,7 +469,9 @@ def marl_table(results: list[dict]) -> dict:
         row's cells (``frame`` or ``frame-ablation``) also give ``capped`` (the seeds whose run
         reached its cap before its training success went flat), ``agent_steps`` and
         ``steps_to_success`` (per threshold: the seeds that reached it and an interval of their
-        agent steps).
+        agent steps), and ``capped_end``: where the capped runs ended, ``success`` (the
+        training success over the rule's window) and ``change`` (its fitted line's change
+        across the window), an interval each; empty without a capped run.
     """
     first = [r for r in results if r["run"].get("row") is None]
     fair = [r for r in results if r["run"].get("row") is not None]
@@ -549,9 +551,14 @@ def _convergence_cell(runs: list[dict]) -> dict:
                    if r["train"]["steps_to_success"][threshold] is not None]
         speed[threshold] = {"reached": len(reached), "of": len(runs),
                             "agent_steps": interval(reached) if reached else None}
+    # where the capped runs ended on their curves: the training success over the rule's
+    # window, and the change of the fitted line across it (how much they were still climbing)
+    capped = [r["train"]["convergence"] for r in runs if r["train"]["capped"]]
+    capped_end = {k: interval([c[k] for c in capped if c[k] is not None])
+                  for k in ("success", "change") if any(c[k] is not None for c in capped)}
     return {"capped": sorted(r["run"]["seed"] for r in runs if r["train"]["capped"]),
             "agent_steps": interval([r["train"]["agent_steps"] for r in runs]),
-            "steps_to_success": speed}
+            "steps_to_success": speed, "capped_end": capped_end}
 
 
 def loop_table(results: list[dict]) -> dict:
