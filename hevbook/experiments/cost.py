@@ -22,10 +22,10 @@ from .grid import (MarlRun, PerceptionRun, _preset_options, datasets, fair_marl_
 #: trained for 65,536 agent steps, two runs at a time on the idle machine, the first update left
 #: out (Push Block ``tiny`` 0.63, its ego frame 0.65; Dungeon Escape ``book`` 1.00; Planar
 #: Construction ``book`` 1.10; before them the grid's own runs took 0.94, 1.21 and 1.24). Push
-#: Block ``coop`` (three agents; the fair Table 3) has its own: 0.44, the fair grid's first
-#: three runs, one a frame, beside one other run (2026-12-24: 830 CPU-s for 2.00 M agent steps
-#: ego-centric, 1,375 for 3.11 M world-centric, 1,003 for 2.10 M ego-forward). A probe beside
-#: one to three other runs had taken 0.76.
+#: Block ``coop`` (three agents; the fair Table 3) has its own: 0.51, the learner's seconds of
+#: the fair grid's first nine runs, arena fixed, beside one other run (2026-12-24: 16,199 s for
+#: 31.7 M agent steps; their first three had run at 0.44, and a probe beside one to three other
+#: runs at 0.76).
 #: Recording and closed-loop costs count every episode to its limit: an upper bound.
 #: A sample recorded with visibility and occlusion costs ``visibility_record_sample_s``: the
 #: grid's own recording of ``push_block-fixed-short`` took 777 s for its 20,000 samples and 142 s
@@ -49,7 +49,7 @@ _COST = {"perception_step_s": {"push_block": 0.315, "dungeon_escape": 0.315,
          "score_sample_s": 0.047,
          "record_sample_s": 0.01, "visibility_record_sample_s": 0.038, "loop_decision_s": 0.02,
          "marl_kilostep_s": {"push_block": 0.63, "dungeon_escape": 1.00,
-                             "planar_construction": 1.10, "push_block-coop": 0.44}}
+                             "planar_construction": 1.10, "push_block-coop": 0.51}}
 
 
 def training_cost(run) -> float:
