@@ -599,8 +599,9 @@ def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
              "threads": threads, "curve": _curve(log)}
     if run.cap is not None:  # trained until flat: whether it got there, and how fast it learnt
         rows = _log_rows(log, len(dict(run.settings).get("curriculum", ())) or 1)
-        train["rule"] = json.loads(ConvergenceRule().to_json())
-        train["convergence"] = _plain(ConvergenceRule().check(rows))
+        rule = ConvergenceRule()
+        train["rule"] = json.loads(rule.to_json())
+        train["convergence"] = _plain(rule.check(rows))
         train["capped"] = not train["convergence"]["converged"]
         window = dict(run.settings).get("promote_window", POCAConfig.promote_window)
         train["steps_to_success"] = {f"{t:g}": steps_to_success(rows, t, min_episodes=window)
