@@ -234,3 +234,32 @@ def test_a_row_below_the_seeds_a_verdict_needs_is_not_compared_in_words():
     (sentence,) = findings.fair_marl_findings(table)["found"]
     assert "too few seeds have finished to compare" in sentence and "whole" not in sentence
     assert "world-centric 2, ego-centric 2 and ego-forward 2, of the 3" in sentence
+
+
+def test_the_verdict_is_checked_over_the_converged_teams_alone():
+    from hevbook.experiments import tables
+
+    results = []
+    for seed in range(5):  # world seeds 3 and 4 hit their cap, still learning and slow
+        slow = seed >= 3
+        results += [_fair_result("world", seed, [100 + seed, 102] if slow else [40 + seed, 42],
+                                 capped=slow),
+                    _fair_result("ego", seed, [60 + seed, 62]),
+                    _fair_result("ego_forward", seed, [61, 63 + seed])]
+    table = tables.marl_table(results)
+    row = table["fair"]["rows"]["push_block-coop-fixed"]
+    assert row["verdict"] == "inconclusive" and row["converged_verdict"] == "reproduced"
+    assert table["fair"]["converged_claim"] == "reproduced"
+    world = row["cells"]["world"]
+    assert world["converged_length"]["n"] == 3 and world["converged_length"]["high"] < 45
+    assert row["cells"]["ego"]["converged_length"]["n"] == 5
+    told = findings.fair_marl_findings(table)
+    (check,) = [f for f in told["found"] if f.startswith("Over the converged teams")]
+    assert "world-centric 3 of 5" in check and "reads reproduced: a different verdict" in check
+    assert "over their converged teams alone: **reproduced**" in tables.fair_markdown(
+        table["fair"])
+    # with no capped team there is nothing to check: no sentence
+    flat = tables.marl_table([r for r in results if not r["train"]["capped"]]
+                             + [_fair_result("world", s, [40 + s, 42]) for s in (3, 4)])
+    assert not any(f.startswith("Over the converged") for f in
+                   findings.fair_marl_findings(flat)["found"])

@@ -294,6 +294,18 @@ def fair_marl_findings(table: dict) -> dict:
                      f"{'s' if len(seeds) > 1 else ''} {_and(map(str, seeds))} reached their "
                      f"cap ({rows[name]['cap']:,} agent steps) before their training success "
                      f"went flat{climb}: those cells compare teams that were still learning.")
+    for name, row in rows.items():  # a capped team is still learning: does it decide the row?
+        lengths = {f: c for f, c in row["cells"].items() if f in FRAMES}
+        if (row["verdict"] is None or row.get("converged_verdict") is None
+                or not any(c.get("capped") for c in lengths.values())
+                or any(c["length"]["n"] < row.get("min_seeds", 1) for c in lengths.values())):
+            continue
+        seeds = _and([f"{FRAME_TITLES[f]} {len(c['seeds']) - len(c['capped'])} of "
+                      f"{len(c['seeds'])}" for f, c in lengths.items()])
+        same = ("the same verdict" if row["converged_verdict"] == row["verdict"]
+                else "a different verdict")
+        found.append(f"Over the converged teams of {_row_title(row)} alone (seeds: {seeds}), "
+                     f"the row reads {row['converged_verdict']}: {same}.")
     speed = []
     for name, row in rows.items():
         parts = []

@@ -465,13 +465,16 @@ def marl_table(results: list[dict]) -> dict:
     Returns:
         ``{"rows": {cell: {"env", "preset", "cells": {frame: ...}, "verdict", ...}},
         "claim": verdict, "runs": n, "fair": {"rows": {...}, "claim": verdict over the
-        primary rows (the arena fixed), "robustness": verdict over the rotated rows}}``. A fair
-        row's cells (``frame`` or ``frame-ablation``) also give ``capped`` (the seeds whose run
+        primary rows (the arena fixed), "converged_claim": the same over their converged
+        teams alone, "robustness": verdict over the rotated rows}}``. A fair row also gives
+        ``converged_verdict``, its verdict over the converged teams alone, and its cells (``frame`` or ``frame-ablation``) also give ``capped`` (the seeds whose run
         reached its cap before its training success went flat), ``agent_steps`` and
         ``steps_to_success`` (per threshold: the seeds that reached it and an interval of their
         agent steps), and ``capped_end``: where the capped runs ended, ``success`` (the
         training success over the rule's window) and ``change`` (its fitted line's change
-        across the window), an interval each; empty without a capped run.
+        across the window), an interval each; empty without a capped run; and
+        ``converged_length``, the episode length over the converged runs alone (``None``
+        without one).
     """
     first = [r for r in results if r["run"].get("row") is None]
     fair = [r for r in results if r["run"].get("row") is not None]
@@ -482,8 +485,11 @@ def marl_table(results: list[dict]) -> dict:
                if r["verdict"] is not None and r["arena"] != "rotated"]
     robust = [r["verdict"] for r in fair_rows.values()
               if r["verdict"] is not None and r["arena"] == "rotated"]
+    converged = [r["converged_verdict"] for r in fair_rows.values()
+                 if r["converged_verdict"] is not None and r["arena"] != "rotated"]
     return {"rows": rows, "claim": _overall(claim), "runs": len(results),
             "fair": {"rows": fair_rows, "claim": _overall(primary),
+                     "converged_claim": _overall(converged),
                      "robustness": _overall(robust), "runs": len(fair)}}
 
 
@@ -538,6 +544,12 @@ def _marl_rows(results: list[dict]) -> dict:
                       if compared else None)
         row["p_world_better"] = {f: _p_improvement(length.get("world"), length.get(f), False)
                                  for f in FRAMES if f != "world"}
+        if row["cap"] is not None:  # the verdict again, over the converged teams alone
+            done = {f: c["converged_length"] for f, c in cells.items() if f in FRAMES}
+            row["converged_verdict"] = (compare(done.get("world"),
+                                                [done.get(f) for f in FRAMES if f != "world"],
+                                                higher_is_better=False)
+                                        if compared else None)
         row["min_seeds"] = MIN_SEEDS  # the seeds a cell needs before the row is compared
         row["paper"] = PAPER_TABLE3.get(row["env"])
     return rows
@@ -556,9 +568,13 @@ def _convergence_cell(runs: list[dict]) -> dict:
     capped = [r["train"]["convergence"] for r in runs if r["train"]["capped"]]
     capped_end = {k: interval([c[k] for c in capped if c[k] is not None])
                   for k in ("success", "change") if any(c[k] is not None for c in capped)}
+    # the cell again over its converged teams alone: the check that a capped team, still
+    # learning, does not decide the row's verdict
+    done = [r["summary"]["length_mean"] for r in runs if not r["train"]["capped"]]
     return {"capped": sorted(r["run"]["seed"] for r in runs if r["train"]["capped"]),
             "agent_steps": interval([r["train"]["agent_steps"] for r in runs]),
-            "steps_to_success": speed, "capped_end": capped_end}
+            "steps_to_success": speed, "capped_end": capped_end,
+            "converged_length": interval(done) if done else None}
 
 
 def loop_table(results: list[dict]) -> dict:
@@ -784,8 +800,9 @@ def fair_markdown(fair: dict) -> str:
             lines.append(f"| {name} | {column} | {capped} | "
                          f"{_fmt(cell['agent_steps'], 1e-3, 0)} | " + " | ".join(speed)
                          + " |")
-    lines += ["", f"Claim on the primary rows (arena fixed): **{fair['claim']}**; on the "
-              f"rotated rows: **{fair['robustness']}**.", ""]
+    lines += ["", f"Claim on the primary rows (arena fixed): **{fair['claim']}**, over their "
+              f"converged teams alone: **{fair['converged_claim']}**; on the rotated rows: "
+              f"**{fair['robustness']}**.", ""]
     lines += _marl_verdicts(fair["rows"])
     return "\n".join(lines) + "\n"
 
