@@ -161,6 +161,8 @@ def _fair_result(frame, seed, lengths, variant="", arena="fixed", capped=False, 
             "episodes": {"length": lengths, "success": [True] * len(lengths)},
             "train": {"seconds": 30.0, "agent_steps": 4000 if capped else 2000,
                       "capped": capped,
+                      "curve": {"agent_steps": [0, 1000, 2000], "stage": [1, 1, 1],
+                                "length": [60.0, 60.0, 60.0]},
                       "convergence": {"success": 0.6 if capped else 0.99,
                                       "change": 0.1 if capped else 0.0},
                       "steps_to_success": {"0.5": 1500 + 100 * seed if reached else None,
@@ -263,3 +265,43 @@ def test_the_verdict_is_checked_over_the_converged_teams_alone():
                              + [_fair_result("world", s, [40 + s, 42]) for s in (3, 4)])
     assert not any(f.startswith("Over the converged") for f in
                    findings.fair_marl_findings(flat)["found"])
+
+
+def test_a_row_with_too_few_converged_teams_is_not_judged_again():
+    from hevbook.experiments import tables
+
+    results = [_fair_result(frame, seed, [40 + 30 * (frame != "world"), 42],
+                            capped=frame == "world" and seed > 0)
+               for seed in range(3) for frame in ("world", "ego", "ego_forward")]
+    table = tables.marl_table(results)
+    assert table["fair"]["rows"]["push_block-coop-fixed"]["verdict"] == "reproduced"
+    (check,) = [f for f in findings.fair_marl_findings(table)["found"]
+                if f.startswith("Over the converged")]
+    assert "world-centric 1 of 3" in check and "cannot be taken again yet: a cell needs 3" in check
+
+
+def test_lengths_still_falling_across_the_window_are_told():
+    from hevbook.experiments import tables
+    from hevbook.marl.convergence import window_change
+
+    rows = [{"agent_steps": a, "length": 100 - a / 100} for a in range(0, 1001, 100)]
+    fit = window_change(rows, "length", 0.4)  # the last 400 agent steps: 4 decisions fewer
+    assert fit["rows"] == 5 and abs(fit["change"] + 4.0) < 1e-9 and abs(fit["mean"] - 92) < 1e-9
+    with pytest.raises(ValueError, match="window must be a share of the run in \\(0, 1\\), got 1"):
+        window_change(rows, "length", 1)
+
+    def with_curve(result, slope):
+        steps = list(range(0, 2001, 100))
+        result["train"]["curve"] = {"agent_steps": steps, "stage": [1] * len(steps),
+                                    "length": [60 + slope * a / 1000 for a in steps]}
+        return result
+
+    results = [with_curve(_fair_result(frame, seed, [40 + 30 * (frame != "world"), 42]),
+                          -10.0 if frame == "world" else 0.0)
+               for seed in range(3) for frame in ("world", "ego", "ego_forward")]
+    cell = tables.marl_table(results)["fair"]["rows"]["push_block-coop-fixed"]["cells"]
+    assert abs(cell["world"]["length_change"]["iqm"] + 8.0) < 1e-6  # 10 a 1,000 steps, over 800
+    assert abs(cell["ego"]["length_change"]["iqm"]) < 1e-6
+    (told,) = [f for f in findings.fair_marl_findings(tables.marl_table(results))["found"]
+               if "training episode length still changed" in f]
+    assert "so the world-centric teams were still getting faster" in told

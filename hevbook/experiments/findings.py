@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 
+from ..marl.convergence import ConvergenceRule
 from .grid import FRAMES
 
 #: how an env is named in prose.
@@ -294,6 +295,22 @@ def fair_marl_findings(table: dict) -> dict:
                      f"{'s' if len(seeds) > 1 else ''} {_and(map(str, seeds))} reached their "
                      f"cap ({rows[name]['cap']:,} agent steps) before their training success "
                      f"went flat{climb}: those cells compare teams that were still learning.")
+    for name, row in rows.items():  # the rule judges the success; the length is the measure
+        trend = {c: cell["length_change"] for c, cell in row["cells"].items()
+                 if cell.get("length_change")}
+        # falling, whole: the interval's top below zero as the sentence prints it (0.1)
+        falling = [column_title(c) for c, iv in trend.items() if iv["high"] < -0.05]
+        if not falling:
+            continue
+        who = ("every column's teams" if len(falling) == len(trend)
+               else f"the {_and(falling)} teams")
+        found.append(f"On {_row_title(row)}, the training episode length still changed across "
+                     f"the rule's window (the last {100 * ConvergenceRule().window:.0f} % of "
+                     "each run): "
+                     + "; ".join(f"{column_title(c)} {interval_text(iv)}"
+                                 for c, iv in trend.items())
+                     + f" decisions. The rule judges the success alone, so {who} were still "
+                     "getting faster when they stopped.")
     for name, row in rows.items():  # a capped team is still learning: does it decide the row?
         lengths = {f: c for f, c in row["cells"].items() if f in FRAMES}
         if (row["verdict"] is None or row.get("converged_verdict") is None
@@ -302,6 +319,11 @@ def fair_marl_findings(table: dict) -> dict:
             continue
         seeds = _and([f"{FRAME_TITLES[f]} {len(c['seeds']) - len(c['capped'])} of "
                       f"{len(c['seeds'])}" for f, c in lengths.items()])
+        need = row.get("min_seeds", 1)
+        if any(len(c["seeds"]) - len(c["capped"]) < need for c in lengths.values()):
+            found.append(f"Over the converged teams of {_row_title(row)} alone (seeds: {seeds})"
+                         f", the verdict cannot be taken again yet: a cell needs {need}.")
+            continue
         same = ("the same verdict" if row["converged_verdict"] == row["verdict"]
                 else "a different verdict")
         found.append(f"Over the converged teams of {_row_title(row)} alone (seeds: {seeds}), "

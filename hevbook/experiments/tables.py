@@ -28,6 +28,7 @@ import os
 
 import numpy as np
 
+from ..marl.convergence import ConvergenceRule, window_change
 from ..marl.evaluate import PAPER_UNIT
 from ..marl.stats import probability_of_improvement, stratified_bootstrap_ci
 from .findings import no_team_learned
@@ -474,7 +475,9 @@ def marl_table(results: list[dict]) -> dict:
         training success over the rule's window) and ``change`` (its fitted line's change
         across the window), an interval each; empty without a capped run; and
         ``converged_length``, the episode length over the converged runs alone (``None``
-        without one).
+        without one); ``length_change``: how much each run's training episode length still
+        changed across its rule's window (:func:`~hevbook.marl.convergence.window_change`
+        on the result's curve, in decisions), an interval over the runs.
     """
     first = [r for r in results if r["run"].get("row") is None]
     fair = [r for r in results if r["run"].get("row") is not None]
@@ -571,10 +574,26 @@ def _convergence_cell(runs: list[dict]) -> dict:
     # the cell again over its converged teams alone: the check that a capped team, still
     # learning, does not decide the row's verdict
     done = [r["summary"]["length_mean"] for r in runs if not r["train"]["capped"]]
+    trend = [c for c in map(_length_change, runs) if np.isfinite(c)]
     return {"capped": sorted(r["run"]["seed"] for r in runs if r["train"]["capped"]),
             "agent_steps": interval([r["train"]["agent_steps"] for r in runs]),
             "steps_to_success": speed, "capped_end": capped_end,
-            "converged_length": interval(done) if done else None}
+            "converged_length": interval(done) if done else None,
+            "length_change": interval(trend) if trend else None}
+
+
+def _length_change(result: dict) -> float:
+    """How much a fair run's training episode length still changed across its rule's window
+    (a fitted line, in decisions), from the learning curve its result keeps: its last
+    curriculum stage only, whose lengths are of the task the run is evaluated on."""
+    curve = result["train"]["curve"]
+    stages = curve.get("stage") or [None] * len(curve["agent_steps"])
+    last = stages[-1] if stages else None
+    rows = [{"agent_steps": a, "length": n}
+            for a, n, st in zip(curve["agent_steps"], curve.get("length", []), stages)
+            if st == last]
+    window = result["train"].get("rule", {}).get("window", ConvergenceRule().window)
+    return window_change(rows, "length", window)["change"] if rows else float("nan")
 
 
 def loop_table(results: list[dict]) -> dict:

@@ -78,22 +78,13 @@ class ConvergenceRule:
             "too few updates", "change": fitted change across the window (``nan`` without a
             fit), "success": mean success over the window, "window_rows": n}``.
         """
-        rows = [r for r in rows if _finite(r.get("success"))]
-        if not rows:
-            return {"converged": False, "why": "too few updates", "change": math.nan,
-                    "success": math.nan, "window_rows": 0}
-        end = float(rows[-1]["agent_steps"])
-        start = end * (1.0 - self.window)
-        tail = [r for r in rows if float(r["agent_steps"]) >= start]
-        steps = np.array([float(r["agent_steps"]) for r in tail])
-        success = np.array([float(r["success"]) for r in tail])
-        mean = float(success.mean())
+        fit = window_change(rows, "success", self.window)
         out = {"converged": False, "why": "too few updates", "change": math.nan,
-               "success": mean, "window_rows": len(tail)}
-        if len(tail) < self.min_rows or steps[-1] <= steps[0]:
+               "success": fit["mean"], "window_rows": fit["rows"]}
+        if fit["rows"] < self.min_rows or math.isnan(fit["change"]):
             return out
-        slope = float(np.polyfit(steps, success, 1)[0])
-        out["change"] = slope * (end - start)
+        out["change"] = fit["change"]
+        mean = fit["mean"]
         if mean >= self.solved:
             out.update(converged=True, why="solved")
         elif abs(out["change"]) <= self.tolerance:
@@ -101,6 +92,42 @@ class ConvergenceRule:
         else:
             out["why"] = "rising" if out["change"] > 0 else "falling"
         return out
+
+
+def window_change(rows: list[dict], key: str, window: float) -> dict:
+    """A line fitted to one logged quantity over the last ``window`` of a run, by agent steps:
+    how much it still changed there. :class:`ConvergenceRule` reads the success this way; the
+    fair Table 3 reads the episode length too, which the rule does not judge.
+
+    Args:
+        rows: log rows in order, each with ``agent_steps`` and ``key`` (rows whose ``key`` is
+            not a number are skipped).
+        key: the quantity, e.g. ``"success"`` or ``"length"``.
+        window: the share of the run, counted in agent steps back from its last row, in (0, 1).
+
+    Returns:
+        ``{"change": the fitted line's change across the window (``nan`` with fewer than two
+        rows, or no steps between them), "mean": the quantity's mean over the window (``nan``
+        without rows), "rows": n}``.
+
+    Raises:
+        ValueError: for a window outside (0, 1).
+    """
+    if isinstance(window, bool) or not isinstance(window, (int, float)) \
+            or not 0.0 < window < 1.0:
+        raise ValueError(f"window must be a share of the run in (0, 1), got {window!r}")
+    rows = [r for r in rows if _finite(r.get(key))]
+    if not rows:
+        return {"change": math.nan, "mean": math.nan, "rows": 0}
+    end = float(rows[-1]["agent_steps"])
+    start = end * (1.0 - window)
+    tail = [r for r in rows if float(r["agent_steps"]) >= start]
+    steps = np.array([float(r["agent_steps"]) for r in tail])
+    values = np.array([float(r[key]) for r in tail])
+    out = {"change": math.nan, "mean": float(values.mean()), "rows": len(tail)}
+    if len(tail) >= 2 and steps[-1] > steps[0]:
+        out["change"] = float(np.polyfit(steps, values, 1)[0]) * (end - start)
+    return out
 
 
 def steps_to_success(rows: list[dict], threshold: float, min_episodes: int = 0) -> int | None:
