@@ -305,3 +305,14 @@ def test_lengths_still_falling_across_the_window_are_told():
     (told,) = [f for f in findings.fair_marl_findings(tables.marl_table(results))["found"]
                if "training episode length still changed" in f]
     assert "so the world-centric teams were still getting faster" in told
+
+
+def test_an_ablation_below_the_seeds_a_comparison_needs_is_not_compared():
+    from hevbook.experiments import tables
+
+    results = [_fair_result(frame, seed, [40, 42]) for seed in range(3)
+               for frame in ("world", "ego", "ego_forward")]
+    results += [_fair_result("ego", seed, [90, 92], variant="half") for seed in range(2)]
+    (told,) = findings.fair_marl_findings(tables.marl_table(results))["ablations"]
+    assert "too few seeds of ego-centric grids of half the extent have finished" in told
+    assert "seeds: 2 and 3, of the 3" in told and "later" not in told

@@ -351,6 +351,13 @@ def fair_marl_findings(table: dict) -> dict:
             if cell is None or ref is None:
                 continue
             a, b = cell["length"], ref["length"]
+            need = row.get("min_seeds", 1)
+            if min(a["n"], b["n"]) < need:  # as for the frames: no comparison of one or two
+                ablations.append(f"On {_row_title(row)}, too few seeds of {what} have finished "
+                                 f"to compare with {FRAME_TITLES[base]} teams ({a['iqm']:.1f} "
+                                 f"against {b['iqm']:.1f} decisions so far; seeds: {a['n']} and "
+                                 f"{b['n']}, of the {need} a comparison needs).")
+                continue
             if _better(a, b, higher_is_better=False):
                 how = "finish sooner than"
             elif _better(b, a, higher_is_better=False):
