@@ -313,13 +313,13 @@ def fair_marl_findings(table: dict) -> dict:
                      "getting faster when they stopped.")
     for name, row in rows.items():  # a capped team is still learning: does it decide the row?
         lengths = {f: c for f, c in row["cells"].items() if f in FRAMES}
+        need = row.get("min_seeds", 1)
         if (row["verdict"] is None or row.get("converged_verdict") is None
                 or not any(c.get("capped") for c in lengths.values())
-                or any(c["length"]["n"] < row.get("min_seeds", 1) for c in lengths.values())):
+                or any(c["length"]["n"] < need for c in lengths.values())):
             continue
         seeds = _and([f"{FRAME_TITLES[f]} {len(c['seeds']) - len(c['capped'])} of "
                       f"{len(c['seeds'])}" for f, c in lengths.items()])
-        need = row.get("min_seeds", 1)
         if any(len(c["seeds"]) - len(c["capped"]) < need for c in lengths.values()):
             found.append(f"Over the converged teams of {_row_title(row)} alone (seeds: {seeds})"
                          f", the verdict cannot be taken again yet: a cell needs {need}.")

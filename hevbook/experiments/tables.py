@@ -468,7 +468,8 @@ def marl_table(results: list[dict]) -> dict:
         "claim": verdict, "runs": n, "fair": {"rows": {...}, "claim": verdict over the
         primary rows (the arena fixed), "converged_claim": the same over their converged
         teams alone, "robustness": verdict over the rotated rows}}``. A fair row also gives
-        ``converged_verdict``, its verdict over the converged teams alone, and its cells (``frame`` or ``frame-ablation``) also give ``capped`` (the seeds whose run
+        ``converged_verdict``, its verdict over the converged teams alone, and its cells
+        (``frame`` or ``frame-ablation``) also give ``capped`` (the seeds whose run
         reached its cap before its training success went flat), ``agent_steps`` and
         ``steps_to_success`` (per threshold: the seeds that reached it and an interval of their
         agent steps), and ``capped_end``: where the capped runs ended, ``success`` (the
@@ -585,13 +586,16 @@ def _convergence_cell(runs: list[dict]) -> dict:
 def _length_change(result: dict) -> float:
     """How much a fair run's training episode length still changed across its rule's window
     (a fitted line, in decisions), from the learning curve its result keeps: its last
-    curriculum stage only, whose lengths are of the task the run is evaluated on."""
+    curriculum stage only (:func:`~hevbook.marl.poca.final_stage_rows`), whose lengths are of
+    the task the run is evaluated on."""
+    from ..marl.poca import final_stage_rows
+
     curve = result["train"]["curve"]
-    stages = curve.get("stage") or [None] * len(curve["agent_steps"])
-    last = stages[-1] if stages else None
-    rows = [{"agent_steps": a, "length": n}
-            for a, n, st in zip(curve["agent_steps"], curve.get("length", []), stages)
-            if st == last]
+    stages = len(dict(result["run"].get("settings", ())).get("curriculum", ())) or 1
+    rows = final_stage_rows([{"agent_steps": a, "length": n, "stage": st} for a, n, st in
+                             zip(curve["agent_steps"], curve["length"],
+                                 curve.get("stage") or [0] * len(curve["agent_steps"]))],
+                            stages)
     window = result["train"].get("rule", {}).get("window", ConvergenceRule().window)
     return window_change(rows, "length", window)["change"] if rows else float("nan")
 
