@@ -733,7 +733,8 @@ _COOP_WARMUP = ("coop_warmup",)
 #: the paper's setting (the arena fixed; Planar Construction's stadium has nothing to rotate),
 #: with Dungeon Escape's has-key signal in a channel of its own in every frame
 #: (``key_signal="channel"``) and Planar Construction on ``few_pucks``, whose episodes the
-#: scripted team finishes. Push Block's rotated row is the robustness check; Dungeon Escape's
+#: scripted team finishes. Push Block's rotated row is the robustness check, with the
+#: :data:`~hevbook.experiments.tables.MIN_SEEDS` seeds a verdict needs; Dungeon Escape's
 #: rotated arena is the first grid's row, every frame of it (its has-key signal drawn).
 FAIR_ROWS = {
     "ci": (FairRow("push_block-coop-fixed", "push_block", "coop", "fixed", 2_048, 4_096, 2,
@@ -748,7 +749,7 @@ FAIR_ROWS = {
              FairRow("planar_construction-few_pucks", "planar_construction", "few_pucks", "none",
                      FAIR_STEPS["planar_construction"], FAIR_CAPS["planar_construction"], 5),
              FairRow("push_block-coop-rotated", "push_block", "coop", "rotated",
-                     FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 2, _COOP_SHAPING,
+                     FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 3, _COOP_SHAPING,
                      _COOP_WARMUP)),
     "paper": (FairRow("push_block-fixed", "push_block", None, "fixed", 15_000_000, 30_000_000, 5),
               FairRow("dungeon_escape-fixed", "dungeon_escape", None, "fixed", 20_000_000,
