@@ -213,7 +213,7 @@ class MarlRun:
         arena: ``"rotated"`` (the env's default, a random goal side), ``"fixed"``, or
             ``"none"`` for an env without the option (Planar Construction's stadium).
         eval_episodes: evaluation episodes (seeds from ``hevbook.marl.evaluate.EVAL_SEED``).
-        settings: :class:`~hevbook.marl.poca.POCAConfig` fields that differ from the stock
+        settings: :class:`~hevbook.marl.poca.config.POCAConfig` fields that differ from the stock
             values, as ``(name, value)`` pairs (:data:`MARL_SETTINGS`).
         row: the Table 3 row the run belongs to, by name (the fair table's rows,
             :data:`FAIR_ROWS`); ``None``: the first grid's, named by the env (``-fixed`` for a
@@ -224,7 +224,7 @@ class MarlRun:
             (the has-key channel, an ego extent, a controller).
         cap: with a cap, the run trains on past ``steps`` until its training success is flat
             by :class:`~hevbook.marl.convergence.ConvergenceRule` (its defaults), or until
-            ``cap`` agent steps (:func:`~hevbook.marl.poca.train_poca`); ``None``: it stops at
+            ``cap`` agent steps (:func:`~hevbook.marl.poca.train.train_poca`); ``None``: it stops at
             ``steps``.
 
     Raises:
@@ -709,7 +709,7 @@ class FairRow:
         seeds: how many of the profile's MARL seeds the row gets.
         options: env options beside the preset, as ``(name, value)`` pairs.
         curriculum: presets trained on in order before ``preset``, its last stage
-            (:class:`~hevbook.marl.poca.POCAConfig`'s ``curriculum``); ``()``: none.
+            (:class:`~hevbook.marl.poca.config.POCAConfig`'s ``curriculum``); ``()``: none.
     """
 
     name: str

@@ -562,7 +562,7 @@ SPEED_THRESHOLDS = (0.5, 0.8)
 def _log_rows(log: dict, stages: int) -> list[dict]:
     """A run's log columns as rows of ``agent_steps``, ``success`` and ``stage_episodes`` (the
     episodes finished in the row's stage so far), those of the last of its ``stages``
-    curriculum stages (:func:`~hevbook.marl.poca.final_stage_rows`)."""
+    curriculum stages (:func:`~hevbook.marl.poca.train.final_stage_rows`)."""
     from ..marl.poca import final_stage_rows
 
     steps = log.get("agent_steps", ())

@@ -4,9 +4,9 @@ Both trainers learn on the same env (Push Block's ``book`` preset, world frame b
 the same grid encoder (:class:`~hevbook.marl.networks.GridEncoder`, 256 wide), the same rollout
 (32 env copies x 64 decisions), minibatch (1,024 agent steps), epochs (3) and cores: SB3 as one
 process with two torch threads, MA-POCA as its learner with two torch threads and its collector
-process (:class:`~hevbook.marl.poca.AsyncCollector`) with one, which plays the next rollout while
-the learner updates and then waits (measured idle: 2,660 agent steps/s with two learner threads
-against 2,180 with one).
+process (:class:`~hevbook.marl.poca.rollout.AsyncCollector`) with one, which plays the next
+rollout while the learner updates and then waits (measured idle: 2,660 agent steps/s with two
+learner threads against 2,180 with one).
 A figure is agent steps per second of the whole learner: collecting the rollout and the updates,
 from the first rollout on (building the networks and the first resets excluded). MA-POCA is
 measured before and after SB3 and its slower figure kept, so a machine whose load changes during
@@ -29,7 +29,7 @@ def measure_poca_throughput(config, agent_steps: int) -> dict:
     """Agent steps per second of MA-POCA learning for ``agent_steps`` (whole rollouts).
 
     Args:
-        config: a :class:`~hevbook.marl.poca.POCAConfig`.
+        config: a :class:`~hevbook.marl.poca.config.POCAConfig`.
         agent_steps: how many agent steps to time (rounded up to whole rollouts; one rollout
             more is trained first and not timed).
 

@@ -7,7 +7,7 @@ compares how fast the frames learn instead. This module separates the two:
 * :class:`ConvergenceRule` says whether a run's training success has gone flat: a line fitted to
   the success over the last ``window`` of the run (by agent steps) changes by at most
   ``tolerance`` across it, or the success is at least ``solved``.
-  :func:`~hevbook.marl.poca.train_poca` trains on past its nominal steps, at the schedule's
+  :func:`~hevbook.marl.poca.train.train_poca` trains on past its nominal steps, at the schedule's
   final values (a constant tail), until the rule holds or a cap is reached.
 * :func:`steps_to_success` is the learning speed: the agent steps at which the training success
   first reaches a threshold, over a full window of episodes.

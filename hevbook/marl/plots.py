@@ -2,8 +2,9 @@
 
 Curves follow Agarwal et al. (2021): at each point of a common grid of agent steps, the
 interquartile mean over the training runs, with a 95 % stratified-bootstrap band. Each run's
-log is read with :func:`read_log` (the ``log.csv`` of :func:`~hevbook.marl.poca.train_poca`)
-and interpolated onto the grid, so runs of different lengths or update sizes line up.
+log is read with :func:`read_log` (the ``log.csv`` of
+:func:`~hevbook.marl.poca.train.train_poca`) and interpolated onto the grid, so runs of different
+lengths or update sizes line up.
 """
 
 from __future__ import annotations
