@@ -13,8 +13,9 @@ import pytest
 from hevbook import experiments
 from hevbook.cli import main
 from hevbook.experiments import tables
-from hevbook.experiments.grid import (ENV_ORDER, GROUNDED_GEOMETRY, LOOP_ENVS, grounded_grid,
+from hevbook.experiments.grid import (GROUNDED_GEOMETRY, LOOP_ENVS, grounded_grid,
                                    grounded_settings)
+from hevbook.experiments.run_specs import ENV_ORDER
 from hevbook.experiments.runner import _team_complete, execute_marl
 
 

@@ -3,12 +3,12 @@ loop, their runner and their summaries (``hevbook experiment perception|marl|loo
 
 from .cost import (BOOK_BUDGET_CPU_HOURS, FAIR_BUDGET_CPU_HOURS, GROUNDED_BUDGET_CPU_HOURS,
                    grid_cost, scoring_cost, training_cost)
-from .grid import (ABLATION_ROW, ABLATION_SEEDS, ABLATIONS, FAIR_ROWS, FRAMES,
-                   GROUNDED_EVERY_SEED, DatasetSpec, FairRow, LoopRun, MarlRun, PerceptionRun,
-                   datasets, fair_marl_grid, find_run, grid, loop_grid, marl_grid,
+from .grid import (ABLATION_ROW, ABLATION_SEEDS, ABLATIONS, FAIR_ROWS, GROUNDED_EVERY_SEED,
+                   FairRow, datasets, fair_marl_grid, find_run, grid, loop_grid, marl_grid,
                    perception_grid)
 from .runner import (default_results_dir, default_work_dir, ensure_dataset, execute,
                      read_result, run_command, run_grid)
+from .run_specs import FRAMES, DatasetSpec, LoopRun, MarlRun, PerceptionRun
 from .tables import load_results, loop_table, marl_table, perception_table
 
 __all__ = ["ABLATION_ROW", "ABLATION_SEEDS", "ABLATIONS", "BOOK_BUDGET_CPU_HOURS",

@@ -39,7 +39,8 @@ import shutil
 import time
 from datetime import datetime, timezone
 
-from .grid import LoopRun, MarlRun, PerceptionRun, find_run
+from .grid import find_run
+from .run_specs import LoopRun, MarlRun, PerceptionRun
 from .runner import (default_results_dir, default_work_dir, loop_models_dir, read_result,
                      result_path, run_command, run_log_path, unfinished_runs)
 

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 
-from .grid import (MarlRun, PerceptionRun, _preset_options, datasets, fair_marl_grid,
-                   grounded_grid, loop_grid, marl_grid, perception_grid)
+from .grid import (_preset_options, datasets, fair_marl_grid, grounded_grid, loop_grid,
+                   marl_grid, perception_grid)
+from .run_specs import MarlRun, PerceptionRun
 
 #: costs used by :func:`grid_cost`, measured on this project's 2-core machine with one thread a
 #: run, wall-clock seconds. Per perception step (batch 8, CNN, 120 x 56; Push Block 945 s and
@@ -57,8 +58,8 @@ def training_cost(run) -> float:
     other run on this project's 2-core machine), from the measured costs in ``_COST``.
 
     Args:
-        run: a :class:`~hevbook.experiments.grid.PerceptionRun` or
-            :class:`~hevbook.experiments.grid.MarlRun`.
+        run: a :class:`~hevbook.experiments.run_specs.PerceptionRun` or
+            :class:`~hevbook.experiments.run_specs.MarlRun`.
 
     Returns:
         Seconds.
@@ -82,7 +83,7 @@ def scoring_cost(run: PerceptionRun) -> float:
     set (the first grid's, scored on its validation split during training).
 
     Args:
-        run: a :class:`~hevbook.experiments.grid.PerceptionRun`.
+        run: a :class:`~hevbook.experiments.run_specs.PerceptionRun`.
 
     Returns:
         Seconds.

@@ -50,7 +50,7 @@ def examples_path(results_dir: str, run) -> str:
 
     Args:
         results_dir: the profile's results directory.
-        run: a :class:`~hevbook.experiments.grid.PerceptionRun`.
+        run: a :class:`~hevbook.experiments.run_specs.PerceptionRun`.
 
     Returns:
         The ``.npz`` path.
@@ -85,7 +85,7 @@ def write_examples(run, model, prior, dataset, val_idx, results_dir: str) -> str
     their camera images).
 
     Args:
-        run: the :class:`~hevbook.experiments.grid.PerceptionRun`.
+        run: the :class:`~hevbook.experiments.run_specs.PerceptionRun`.
         model: its trained :class:`~hevbook.perception.model.HEVCVT`.
         prior: its :class:`~hevbook.perception.baselines.MapPrior`.
         dataset: the run's dataset, opened for its target frame.
@@ -177,7 +177,7 @@ def read_examples(results_dir: str, dataset_name: str) -> dict | None:
         {"probabilities", "target" (float in [0, 1]), "prior", "classes"}}}``, or ``None``
         without images.
     """
-    from .grid import FRAMES
+    from .run_specs import FRAMES
 
     path = images_path(results_dir, dataset_name)
     if not os.path.isfile(path):

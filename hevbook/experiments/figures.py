@@ -12,7 +12,7 @@ import numpy as np
 from ..render.figures import PAGE_WIDTH_IN, class_legend, reserve_legend_space
 from ..render.grids import grid_rgb
 from .findings import FRAME_TITLES, column_title
-from .grid import FRAMES, marl_column_name, marl_row_name
+from .run_specs import FRAMES, marl_column_name, marl_row_name
 
 #: the threshold at which a predicted probability counts as occupied (the tables' IoU at 0.4).
 THRESHOLD = 0.4

@@ -19,7 +19,7 @@ import json
 import os
 
 from ..marl.convergence import ConvergenceRule
-from .grid import FRAMES
+from .run_specs import FRAMES
 
 #: how an env is named in prose.
 ENV_TITLES = {"push_block": "Push Block", "dungeon_escape": "Dungeon Escape",

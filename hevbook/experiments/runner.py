@@ -27,7 +27,8 @@ import sys
 import time
 from datetime import datetime, timezone
 
-from .grid import LoopRun, MarlRun, PerceptionRun, find_run, grid
+from .grid import find_run, grid
+from .run_specs import LoopRun, MarlRun, PerceptionRun
 
 #: a result file's schema version (bump when its fields change meaning).
 RESULT_VERSION = 1
@@ -56,8 +57,8 @@ def result_path(results_dir: str, run) -> str:
 
     Args:
         results_dir: the results directory.
-        run: a :class:`~hevbook.experiments.grid.PerceptionRun` or
-            :class:`~hevbook.experiments.grid.MarlRun`.
+        run: a :class:`~hevbook.experiments.run_specs.PerceptionRun` or
+            :class:`~hevbook.experiments.run_specs.MarlRun`.
     """
     return os.path.join(results_dir, run.id + ".json")
 
@@ -122,7 +123,7 @@ def dataset_dir(work_dir: str, spec) -> str:
 
     Args:
         work_dir: the work directory.
-        spec: the :class:`~hevbook.experiments.grid.DatasetSpec`.
+        spec: the :class:`~hevbook.experiments.run_specs.DatasetSpec`.
 
     Returns:
         The dataset directory.
@@ -138,7 +139,7 @@ def ensure_dataset(spec, work_dir: str, progress: bool = False) -> str:
     size, episode length and visibility (:func:`check_dataset_matches`).
 
     Args:
-        spec: the :class:`~hevbook.experiments.grid.DatasetSpec`.
+        spec: the :class:`~hevbook.experiments.run_specs.DatasetSpec`.
         work_dir: the work directory (the dataset goes to its ``data/``).
         progress: show the recorder's progress bar.
 
@@ -169,7 +170,7 @@ def check_dataset_matches(spec, manifest: dict, path: str) -> None:
     """Check that a recorded dataset is the one a spec describes.
 
     Args:
-        spec: the :class:`~hevbook.experiments.grid.DatasetSpec`.
+        spec: the :class:`~hevbook.experiments.run_specs.DatasetSpec`.
         manifest: the dataset's manifest.
         path: its directory (for the message).
 
@@ -243,7 +244,7 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
     the same way. The result holds these under ``report``, beside the ``validation`` block.
 
     Args:
-        run: the :class:`~hevbook.experiments.grid.PerceptionRun`.
+        run: the :class:`~hevbook.experiments.run_specs.PerceptionRun`.
         work_dir: the work directory.
         results_dir: the results directory.
         threads: torch threads.
@@ -338,7 +339,7 @@ def perception_train_config(run: PerceptionRun, data: str, out: str, threads: in
     seed, backbone, grounding and geometry, and its ``settings``.
 
     Args:
-        run: the :class:`~hevbook.experiments.grid.PerceptionRun`.
+        run: the :class:`~hevbook.experiments.run_specs.PerceptionRun`.
         data: its dataset directory.
         out: its run directory.
         threads: torch threads.
@@ -488,7 +489,7 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
     ``eval_episodes`` episodes from the evaluation seed, sampling actions.
 
     Args:
-        run: the :class:`~hevbook.experiments.grid.MarlRun`.
+        run: the :class:`~hevbook.experiments.run_specs.MarlRun`.
         work_dir: the work directory.
         results_dir: the results directory.
         threads: torch threads.
@@ -639,7 +640,7 @@ def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1
     read beside what those maps scored.
 
     Args:
-        run: the :class:`~hevbook.experiments.grid.LoopRun`.
+        run: the :class:`~hevbook.experiments.run_specs.LoopRun`.
         work_dir: the work directory (the team's and the model's runs live there).
         results_dir: the results directory.
         threads: torch threads.

@@ -32,7 +32,7 @@ from ..marl.convergence import ConvergenceRule, window_change
 from ..marl.evaluate import PAPER_UNIT
 from ..marl.stats import probability_of_improvement, stratified_bootstrap_ci
 from .findings import no_team_learned
-from .grid import FRAMES, marl_column_name, marl_row_name
+from .run_specs import FRAMES, marl_column_name, marl_row_name
 
 #: Table 2 of the paper: HEV-CVT validation IoU (%), one model per cell.
 PAPER_TABLE2 = {"push_block": {"world": 96.94, "ego": 63.87, "ego_forward": 64.22},
@@ -248,7 +248,7 @@ def perception_table(results: list[dict]) -> dict:
 
 
 #: the models of a row of Table 2 again, as a run's ``variant`` names them
-#: (:class:`~hevbook.experiments.grid.PerceptionRun`), in the order the table shows them.
+#: (:class:`~hevbook.experiments.run_specs.PerceptionRun`), in the order the table shows them.
 VARIANTS = ("grounded", "paper", "true-pose")
 _VARIANT_OF_GROUNDING = {"estimated": "grounded", "none": "paper", "true": "true-pose"}
 #: what the markdown calls each variant and baseline.
