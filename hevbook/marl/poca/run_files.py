@@ -27,6 +27,7 @@ CONVERGENCE = "convergence.json"
 LOG = "log.csv"
 #: the commands that made a run, with their commits (written by ``hevbook train``).
 COMMANDS = "commands.json"
+#: the columns of ``log.csv``, one row per update.
 LOG_FIELDS = ("update", "agent_steps", "env_steps", "episodes", "stage", "preset", "return",
               "length", "success", "delivered", "policy_loss", "value_loss", "baseline_loss",
               "entropy", "approx_kl", "clip_fraction", "lr", "beta", "epsilon",
