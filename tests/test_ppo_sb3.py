@@ -10,9 +10,10 @@ from gymnasium import spaces
 
 from hevbook.envs.heuristics import heuristic_policy
 from hevbook.envs.rollout import run_episode
-from hevbook.marl.ppo_sb3 import (LOG_COLUMNS, AgentVecEnv, GridFeaturesExtractor, SB3PPOConfig,
-                                  SB3TeamPolicy, checkpoint_paths, load_checkpoint,
-                                  measure_sb3_throughput, train_sb3_ppo)
+from hevbook.marl.agent_vec_env import AgentVecEnv
+from hevbook.marl.ppo_sb3 import (LOG_COLUMNS, GridFeaturesExtractor, SB3PPOConfig, SB3TeamPolicy,
+                                  checkpoint_paths, load_checkpoint, measure_sb3_throughput,
+                                  train_sb3_ppo)
 
 #: a tiny Push Block: 2 agents, one size-1 block, short episodes.
 TINY = dict(arena_size=12.0, goal_depth=3.0, n_agents=2, block_counts=(1, 0, 0), max_steps=50)
