@@ -151,15 +151,18 @@ def test_table3_for_the_page_says_no_team_learned_where_all_timed_out():
             assert f"* {name}: **inconclusive**" not in page
 
 
-def _fair_result(frame, seed, lengths, variant="", arena="fixed", capped=False, reached=True):
+def _fair_result(frame, seed, lengths, variant="", arena="fixed", capped=False, reached=True,
+                 success=True):
+    """A fair run's result; ``success``: every episode's, or one per episode."""
+    won = list(success) if isinstance(success, (list, tuple)) else [success] * len(lengths)
     return {"limit": 150, "run": {"env": "push_block", "frame": frame, "seed": seed,
                                   "preset": "coop", "arena": arena, "steps": 1000,
                                   "row": f"push_block-coop-{arena}", "variant": variant,
                                   "cap": 4000,
                                   "settings": [["curriculum", ["coop_warmup", "coop"]]]},
-            "summary": {"success_rate": 1.0, "length_mean": sum(lengths) / len(lengths),
-                        "delivered": 2.0},
-            "episodes": {"length": lengths, "success": [True] * len(lengths)},
+            "summary": {"success_rate": sum(won) / len(won),
+                        "length_mean": sum(lengths) / len(lengths), "delivered": 2.0},
+            "episodes": {"length": lengths, "success": won},
             "train": {"seconds": 30.0, "agent_steps": 4000 if capped else 2000,
                       "capped": capped,
                       "curve": {"agent_steps": [0, 1000, 2000], "stage": [1, 1, 1],
@@ -317,3 +320,23 @@ def test_an_ablation_below_the_seeds_a_comparison_needs_is_not_compared():
     (told,) = findings.fair_marl_findings(tables.marl_table(results))["ablations"]
     assert "too few seeds of ego-centric grids of half the extent have finished" in told
     assert "seeds: 2 and 3, of the 3" in told and "later" not in told
+
+
+def test_an_ablation_whose_teams_never_finish_is_told_as_timeouts_not_as_later():
+    from hevbook.experiments import tables
+
+    results = [_fair_result(frame, seed, [40, 42]) for seed in range(3)
+               for frame in ("world", "ego", "ego_forward")]
+    results += [_fair_result("world", seed, [150, 150], variant="turn", success=False)
+                for seed in range(3)]
+    # half the extent: later, and fewer episodes finished (one of each seed's two)
+    results += [_fair_result("ego", seed, [90, 150], variant="half", success=[True, False])
+                for seed in range(3)]
+    table = tables.marl_table(results)
+    assert table["fair"]["rows"]["push_block-coop-fixed"]["cells"]["world-turn"]["success"][
+        "high"] == 0
+    half, turn = sorted(findings.fair_marl_findings(table)["ablations"])
+    assert "turning controller did not finish one evaluation episode" in turn
+    assert "150-decision limit" in turn and "later" not in turn
+    assert "half the extent finish later than ego-centric teams" in half
+    assert "they also finish fewer of their episodes (success" in half

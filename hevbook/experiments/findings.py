@@ -358,15 +358,26 @@ def fair_marl_findings(table: dict) -> dict:
                                  f"against {b['iqm']:.1f} decisions so far; seeds: {a['n']} and "
                                  f"{b['n']}, of the {need} a comparison needs).")
                 continue
+            won, ref_won = cell["success"], ref["success"]
+            if won["high"] == 0:  # lengths of timeouts alone: say so, not "later"
+                ablations.append(f"On {_row_title(row)}, teams on {what} did not finish one "
+                                 f"evaluation episode (every length the {row['limit']}-decision "
+                                 f"limit), where {FRAME_TITLES[base]} teams finished "
+                                 f"{interval_text(ref_won, digits=2)} of theirs in "
+                                 f"{interval_text(b)} decisions.")
+                continue
             if _better(a, b, higher_is_better=False):
                 how = "finish sooner than"
             elif _better(b, a, higher_is_better=False):
                 how = "finish later than"
             else:
                 how = "are not told apart from"
+            fewer = (f"; they also finish fewer of their episodes (success "
+                     f"{interval_text(won, digits=2)} against {interval_text(ref_won, digits=2)})"
+                     if _better(ref_won, won, higher_is_better=True) else "")
             ablations.append(f"On {_row_title(row)}, teams on {what} {how} "
                              f"{FRAME_TITLES[base]} teams ({interval_text(a)} against "
-                             f"{interval_text(b)} decisions).")
+                             f"{interval_text(b)} decisions){fewer}.")
     compared = [n for n, r in rows.items() if r["verdict"] is not None and n not in unlearned
                 and r["arena"] != "rotated"]
     headline = (f"{fair['claim']}: world-centric teams finish sooner in "
