@@ -121,6 +121,7 @@ def test_unknown_names_are_refused_with_what_is_allowed():
     ("ego_extent", 0.05, r"a number in \[0.1, 1.0\]"),
     ("ego_extent_mode", "crop", r"one of \['mask', 'finer'\]"),
     ("heading_marker", "yes", "True or False"),
+    ("heading_channels", 1, "True or False"),
 ])
 def test_out_of_range_options_name_the_value(option, value, allowed):
     with pytest.raises(ValueError, match=rf"option {option}={re.escape(repr(value))} .*allowed: "
@@ -334,3 +335,27 @@ def test_heading_markers_show_each_agent_s_heading_in_the_world_grid(name, backe
         assert (ahead > 0).all(), (name, agent)  # every marker cell lies in front of the agent
     assert not np.array_equal(env.state(), plain.state())
     assert np.array_equal(env.ground_truth(), plain.ground_truth())  # the target is unchanged
+
+
+
+@pytest.mark.parametrize("name", ENVS)
+def test_heading_channels_give_each_agent_its_own_world_heading(name):
+    env = hevbook.make_env(name, frame="world", controller="turn", heading_channels=True)
+    plain = hevbook.make_env(name, frame="world", controller="turn")
+    assert env.channel_names == plain.channel_names + ("heading_cos", "heading_sin")
+    agent = env.possible_agents[0]
+    assert env.observation_space(agent).shape == (
+        plain.observation_space(agent).shape[0] + 2, *plain.observation_space(agent).shape[1:])
+    for e in (env, plain):
+        e.reset(seed=2)
+    for step in range(3):  # turning changes the channels, and only them
+        obs = env.step({a: 3 for a in env.agents})[0]
+        bare = plain.step({a: 3 for a in plain.agents})[0]
+        for a, o in obs.items():
+            heading = env.agent_poses()[env.agent_name_mapping[a], 2]
+            assert env.observation_space(a).contains(o)
+            np.testing.assert_array_equal(o[:-2], bare[a])
+            np.testing.assert_allclose(o[-2], (1 + np.cos(heading)) / 2, atol=1e-6)
+            np.testing.assert_allclose(o[-1], (1 + np.sin(heading)) / 2, atol=1e-6)
+    assert np.array_equal(env.state(), plain.state())  # the state and target are unchanged
+    assert np.array_equal(env.ground_truth(), plain.ground_truth())

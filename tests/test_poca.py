@@ -257,7 +257,7 @@ def test_a_team_trains_with_the_controller_swapped(tmp_path, frame, controller):
     """The controller ablation: actions take the controller's format, not the frame's."""
     config = POCAConfig(env="push_block", frame=frame, preset="tiny", n_envs=2, horizon=8,
                         minibatch=16, epochs=1,
-                        env_options={"controller": controller, "heading_marker": True,
+                        env_options={"controller": controller, "heading_channels": True,
                                      "rotate_arena": False})
     row = train_poca(config, 64, str(tmp_path / "run"), progress=False)
     assert row["agent_steps"] >= 64, row

@@ -16,8 +16,8 @@ The controller follows the frame unless the ``controller`` option says otherwise
 (:func:`frame_options`, shared by every env): ``"compass"`` is the world agents' controller and
 ``"turn"`` the ego agents', so that a frame's observations can be paired with the other
 frame's controller (the action space follows the controller). The same options give the ego
-grids an extent of their own (``ego_extent``) and can mark every agent's heading in the RL grids
-(``heading_marker``).
+grids an extent of their own (``ego_extent``), and can mark every agent's heading in the RL grids
+(``heading_marker``) or give each agent its own heading as two channels (``heading_channels``).
 """
 
 from __future__ import annotations
@@ -147,6 +147,8 @@ CONTROLLERS = ("compass", "turn")
 EGO_EXTENT_MODES = ("mask", "finer")
 #: least side of the heading marker's square (``heading_marker``), world units
 HEADING_MARKER_SIZE = 0.5
+#: the channels ``heading_channels`` appends: the agent's own heading in the world frame
+HEADING_CHANNELS = ("heading_cos", "heading_sin")
 
 
 def _controller(x) -> str | None:
@@ -187,10 +189,17 @@ def frame_options() -> dict[str, Option]:
       the state (not in the ground truth), so that an agent's heading can be read in every
       frame: a 1 x 1 box or a disc shows it only up to a quarter turn or not at all, which the
       ``turn`` controller needs in the world frame.
+    * ``heading_channels``: append two constant channels to each agent's RL grid, its own
+      heading in the world frame as ``(1 + cos)/2`` and ``(1 + sin)/2`` (channels
+      ``heading_cos`` and ``heading_sin``), so that the ``turn`` controller can be paired with
+      world grids without the agent having to find its heading in a few cells of its grid. The
+      marker above is a shape a convolution must pick out from the agent's body: on Push Block
+      ``coop`` with world grids and the turning controller, teams with markers had not finished
+      the warm-up after 4 M agent steps (:ref:`design notes <design-reporting>`).
 
     Returns:
-        ``{"controller", "ego_extent", "ego_extent_mode", "heading_marker"}`` as
-        :class:`Option` objects.
+        ``{"controller", "ego_extent", "ego_extent_mode", "heading_marker",
+        "heading_channels"}`` as :class:`Option` objects.
     """
     return {
         "controller": Option(None, _controller,
@@ -205,6 +214,9 @@ def frame_options() -> dict[str, Option]:
         "heading_marker": Option(False, is_bool,
                                  "draw a small square in front of every agent in the RL grids "
                                  "and the state, so headings show in every frame"),
+        "heading_channels": Option(False, is_bool,
+                                   "append each agent's own heading in the world frame to its RL "
+                                   "grid as two constant channels, (1 + cos)/2 and (1 + sin)/2"),
     }
 
 
@@ -291,8 +303,10 @@ class ArenaEnv(ParallelEnv):
             "world", self.RL_GRID, self.rl_cell_size,
             tuple(Channel("agent") if c.name == "self" else c for c in self.RL_CHANNELS
                   if c.name != "allies"))
-        #: the channels of the RL observation: the sensor's, then the env's signal channels
-        self.channel_names = self.sensor.channel_names + self._signal_channel_names()
+        #: the channels of the RL observation: the sensor's, the env's signal channels, then
+        #: the agent's heading (``heading_channels``)
+        self.channel_names = (self.sensor.channel_names + self._signal_channel_names()
+                              + (HEADING_CHANNELS if o.get("heading_channels") else ()))
         obs_space = spaces.Box(0.0, 1.0, (len(self.channel_names), *self.sensor.shape),
                                dtype=np.float32)
         act_space = (spaces.MultiDiscrete([3, 3]) if self.controller == "compass"
@@ -386,7 +400,7 @@ class ArenaEnv(ParallelEnv):
 
     def _rl_grids(self, frame: str, observers) -> np.ndarray:
         """The RL observation grids of ``observers`` in ``frame``: the sensor's grids, with the
-        heading markers, the ego window and the env's signal channels."""
+        heading markers, the ego window, the env's signal channels and the heading channels."""
         if frame not in self._frame_sensors:
             self._frame_sensors[frame] = self._rl_sensor(frame)
         grids = self._sense(self._frame_sensors[frame], observers,
@@ -394,7 +408,16 @@ class ArenaEnv(ParallelEnv):
         mask = self._ego_masks.get(frame)
         if mask is not None:
             grids *= mask
-        return self._signal_channels(grids, observers)
+        grids = self._signal_channels(grids, observers)
+        if not self.options.get("heading_channels", False):
+            return grids
+        heading = self.agent_poses()[np.asarray(observers, dtype=np.int64), 2]
+        n, c, h, w = grids.shape
+        out = np.empty((n, c + 2, h, w), dtype=np.float32)
+        out[:, :c] = grids
+        out[:, c] = ((1.0 + np.cos(heading)) / 2.0)[:, None, None]
+        out[:, c + 1] = ((1.0 + np.sin(heading)) / 2.0)[:, None, None]
+        return out
 
     def ground_truth_sensor(self, frame: str) -> GridSensor:
         """The perception ground-truth grid (:ref:`design notes <design-grid-sensors>`) in

@@ -163,7 +163,7 @@ OPTIONS = {
                          "all ones while the observer carries it (the same in every frame)"),
     # two cameras per agent, yawed left and right (design notes: Cameras)
     **camera_options((33.0, -33.0)),
-    # controller, ego extent and heading markers (hevbook.envs.base.frame_options)
+    # controller, ego extent, heading markers and channels (hevbook.envs.base.frame_options)
     **frame_options(),
 }
 

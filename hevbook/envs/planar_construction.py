@@ -96,6 +96,7 @@ difference between compared agents, but :meth:`PlanarConstructionEnv.agent_vecto
 ``ego_extent``          1.0      side of the ego grids as a fraction of the world grid's
 ``ego_extent_mode``     "mask"   ``"mask"`` (same cells, blank outside) or ``"finer"``
 ``heading_marker``      False    a square in front of every agent in the RL grids and state
+``heading_channels``    False    the agent's own heading as two constant channels, appended
 ======================  =======  =============================================================
 
 Presets: ``small``, ``book`` (``small`` with ``shaping=0.5``), ``few_pucks`` (``book`` with one

@@ -439,12 +439,14 @@ FAIR_ROWS = {
 #: the ablations of the fair table's first row (:data:`ABLATION_ROW`): name -> (frame, env
 #: options). ``half``: the ego grid's extent halved (``ego_extent=0.5``, the cells outside
 #: blanked), so that the ego frame sees less than the world frame (the information claim);
-#: ``turn``: world-frame grids with the ego frame's turning controller (and heading markers,
-#: which that controller needs in a frame that does not turn with the agent); ``compass``:
+#: ``turn``: world-frame grids with the ego frame's turning controller, and each agent's heading
+#: as two channels (``heading_channels``), which that controller needs in a frame that does not
+#: turn with the agent (a heading marker drawn in the grid was too faint to learn from, design
+#: notes); ``compass``:
 #: ego grids with the world frame's compass controller. The last two measure perception and
 #: control apart.
 ABLATIONS = {"half": ("ego", (("ego_extent", 0.5),)),
-             "turn": ("world", (("controller", "turn"), ("heading_marker", True))),
+             "turn": ("world", (("controller", "turn"), ("heading_channels", True))),
              "compass": ("ego", (("controller", "compass"),))}
 #: the row whose cells the ablations vary
 ABLATION_ROW = "push_block-coop-fixed"
