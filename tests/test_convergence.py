@@ -49,6 +49,22 @@ def test_a_solved_run_converges_whatever_its_slope_and_too_few_updates_never_do(
     assert not nothing["converged"] and nothing["window_rows"] == 0
 
 
+def test_a_level_stretch_of_a_stage_that_began_inside_the_window_is_not_a_plateau():
+    # a curriculum's last stage, begun at 1.6 M of a 2 M-step run: near zero and level, as a
+    # team that has only begun the harder task (the first world-turn run stopped there)
+    rule = ConvergenceRule()
+    late = [r for r in _rows(np.full(200, 0.04), 10_000) if r["agent_steps"] > 1_600_000]
+    recent = rule.check(late)
+    assert not recent["converged"] and recent["why"] == "too recent"
+    assert abs(recent["change"]) <= rule.tolerance
+    # the same level success over a stage that began before the window is flat
+    early = [r for r in _rows(np.full(200, 0.04), 10_000) if r["agent_steps"] > 1_000_000]
+    assert rule.check(early)["why"] == "flat"
+    # a stage solved inside the window is solved, however recent
+    solved = [dict(r, success=0.97) for r in late]
+    assert rule.check(solved)["why"] == "solved"
+
+
 def test_the_default_rule_waits_for_a_plateau_of_two_fifths_of_the_run():
     # climbing for 80 % of the run, then level for its last fifth: a fifth-long window calls
     # it flat, the default (40 %) sees the climb in its first half

@@ -6,7 +6,9 @@ compares how fast the frames learn instead. This module separates the two:
 
 * :class:`ConvergenceRule` says whether a run's training success has gone flat: a line fitted to
   the success over the last ``window`` of the run (by agent steps) changes by at most
-  ``tolerance`` across it, or the success is at least ``solved``.
+  ``tolerance`` across it, or the success is at least ``solved``. A flat line counts only where
+  the rows cover the whole window: a curriculum stage that began inside it has only begun to
+  learn its task, and its first, level stretch near zero is not a plateau.
   :func:`~hevbook.marl.poca.train.train_poca` trains on past its nominal steps, at the schedule's
   final values (a constant tail), until the rule holds or a cap is reached.
 * :func:`steps_to_success` is the learning speed: the agent steps at which the training success
@@ -75,8 +77,10 @@ class ConvergenceRule:
 
         Returns:
             ``{"converged": bool, "why": "flat" | "solved" | "rising" | "falling" |
-            "too few updates", "change": fitted change across the window (``nan`` without a
-            fit), "success": mean success over the window, "window_rows": n}``.
+            "too recent" | "too few updates", "change": fitted change across the window
+            (``nan`` without a fit), "success": mean success over the window, "window_rows":
+            n}``. ``"too recent"``: the line is level, but the rows begin inside the window
+            (the stage they are of began there), so it is not yet a plateau.
         """
         fit = window_change(rows, "success", self.window)
         out = {"converged": False, "why": "too few updates", "change": math.nan,
@@ -88,7 +92,15 @@ class ConvergenceRule:
         if mean >= self.solved:
             out.update(converged=True, why="solved")
         elif abs(out["change"]) <= self.tolerance:
-            out.update(converged=True, why="flat")
+            # the window reaches back to (1 - window) of the last finite row's agent steps, as
+            # the fit does; the rows' stage began an update before its first row (a run
+            # without a curriculum at 0), and a stage that began after that has not filled it
+            end = max(float(r["agent_steps"]) for r in rows if _finite(r.get("success")))
+            first, second = (float(r["agent_steps"]) for r in rows[:2])
+            if first - (second - first) > end * (1.0 - self.window):
+                out["why"] = "too recent"
+            else:
+                out.update(converged=True, why="flat")
         else:
             out["why"] = "rising" if out["change"] > 0 else "falling"
         return out
