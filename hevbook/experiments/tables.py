@@ -586,8 +586,8 @@ def _convergence_cell(runs: list[dict]) -> dict:
 def _length_change(result: dict) -> float:
     """How much a fair run's training episode length still changed across its rule's window
     (a fitted line, in decisions), from the learning curve its result keeps: its last
-    curriculum stage only (:func:`~hevbook.marl.poca.train.final_stage_rows`), whose lengths are of
-    the task the run is evaluated on."""
+    curriculum stage only (:func:`~hevbook.marl.poca.train.final_stage_rows`), whose lengths are
+    of the task the run is evaluated on."""
     from ..marl.poca import final_stage_rows
 
     curve = result["train"]["curve"]

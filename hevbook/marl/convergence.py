@@ -92,12 +92,10 @@ class ConvergenceRule:
         if mean >= self.solved:
             out.update(converged=True, why="solved")
         elif abs(out["change"]) <= self.tolerance:
-            # the window reaches back to (1 - window) of the last finite row's agent steps, as
-            # the fit does; the rows' stage began an update before its first row (a run
-            # without a curriculum at 0), and a stage that began after that has not filled it
-            end = max(float(r["agent_steps"]) for r in rows if _finite(r.get("success")))
+            # the rows' stage began an update before its first row (a run without a curriculum
+            # at 0); a stage that began after the window's start has not filled it
             first, second = (float(r["agent_steps"]) for r in rows[:2])
-            if first - (second - first) > end * (1.0 - self.window):
+            if first - (second - first) > fit["start"]:
                 out["why"] = "too recent"
             else:
                 out.update(converged=True, why="flat")
@@ -120,7 +118,8 @@ def window_change(rows: list[dict], key: str, window: float) -> dict:
     Returns:
         ``{"change": the fitted line's change across the window (``nan`` with fewer than two
         rows, or no steps between them), "mean": the quantity's mean over the window (``nan``
-        without rows), "rows": n}``.
+        without rows), "rows": n, "start": the agent steps where the window begins (``nan``
+        without rows)}``.
 
     Raises:
         ValueError: for a window outside (0, 1).
@@ -130,13 +129,13 @@ def window_change(rows: list[dict], key: str, window: float) -> dict:
         raise ValueError(f"window must be a share of the run in (0, 1), got {window!r}")
     rows = [r for r in rows if _finite(r.get(key))]
     if not rows:
-        return {"change": math.nan, "mean": math.nan, "rows": 0}
+        return {"change": math.nan, "mean": math.nan, "rows": 0, "start": math.nan}
     end = float(rows[-1]["agent_steps"])
     start = end * (1.0 - window)
     tail = [r for r in rows if float(r["agent_steps"]) >= start]
     steps = np.array([float(r["agent_steps"]) for r in tail])
     values = np.array([float(r[key]) for r in tail])
-    out = {"change": math.nan, "mean": float(values.mean()), "rows": len(tail)}
+    out = {"change": math.nan, "mean": float(values.mean()), "rows": len(tail), "start": start}
     if len(tail) >= 2 and steps[-1] > steps[0]:
         out["change"] = float(np.polyfit(steps, values, 1)[0]) * (end - start)
     return out
