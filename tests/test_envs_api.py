@@ -188,7 +188,7 @@ def test_deliveries_count_the_objects_a_scripted_team_brings_home(env_name):
     assert env.count_deliveries(["sacrifice", "key_picked", "portal"]) == 0
 
 
-# -- the frame options (hevbook.envs.base.frame_options) -------------------------------------
+# -- the frame options (hevbook.envs.options.frame_options) -------------------------------------
 CONTROLLER_PAIRS = [("world", "turn"), ("ego", "compass"), ("ego_forward", "compass")]
 
 

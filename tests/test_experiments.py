@@ -156,7 +156,7 @@ def test_the_fair_table_plays_every_frame_on_one_arena_until_flat_first_row_firs
         if profile != "ci" and row.arena != "rotated":
             assert row.seeds == 5
         elif profile != "ci":  # a robustness row that can reach a verdict
-            assert row.seeds >= experiments.tables.MIN_SEEDS
+            assert row.seeds >= experiments.verdicts.MIN_SEEDS
     ablated = {r.variant for r in fair if r.variant}
     for variant in ablated:  # the ablations get the row's first seeds
         assert [r.seed for r in fair if r.variant == variant] == list(

@@ -230,13 +230,13 @@ def test_the_intro_leads_table3_with_the_fair_verdict_once_a_primary_row_has_run
 
 
 def test_a_row_below_the_seeds_a_verdict_needs_is_not_compared_in_words():
-    from hevbook.experiments import tables
+    from hevbook.experiments import tables, verdicts
 
     results = [_fair_result(frame, seed, [40 + 30 * (frame != "world"), 42])
                for seed in range(2) for frame in ("world", "ego", "ego_forward")]
     table = tables.marl_table(results)
     row = table["fair"]["rows"]["push_block-coop-fixed"]
-    assert row["min_seeds"] == tables.MIN_SEEDS == 3 and row["verdict"] == "inconclusive"
+    assert row["min_seeds"] == verdicts.MIN_SEEDS == 3 and row["verdict"] == "inconclusive"
     (sentence,) = findings.fair_marl_findings(table)["found"]
     assert "too few seeds have finished to compare" in sentence and "whole" not in sentence
     assert "world-centric 2, ego-centric 2 and ego-forward 2, of the 3" in sentence

@@ -84,7 +84,7 @@ def test_random_scenes_give_identical_grids(frame, shape, cell):
     assert grids > 800
 
 
-#: the frame options (hevbook.envs.base.frame_options) and Dungeon Escape's has-key channel:
+#: the frame options (hevbook.envs.options.frame_options) and Dungeon Escape's has-key channel:
 #: each env and frame is also compared with them set, the controller swapped
 FRAME_OPTIONS = {"heading_marker": True, "ego_extent": 0.5}
 OPTION_CASES = [({}, None), (FRAME_OPTIONS, "mask"), (FRAME_OPTIONS, "finer")]

@@ -22,7 +22,7 @@ def make_env(name: str, frame: str = "world", render_mode: str | None = None,
         name: ``"push_block"``, ``"dungeon_escape"`` or ``"planar_construction"``.
         frame: ``"world"`` (the Herd's Eye View), ``"ego"`` or ``"ego_forward"``: the frame of
             the grid observation and, unless the ``controller`` option says otherwise
-            (:func:`~hevbook.envs.base.frame_options`), of the controller.
+            (:func:`~hevbook.envs.options.frame_options`), of the controller.
         render_mode: ``None`` or ``"rgb_array"`` (a top-down image from ``env.render()``).
         preset: a named preset of the env (``env.PRESETS``), applied before ``options``.
         **options: env options (``env.OPTIONS``); defaults are the paper's values.

@@ -92,7 +92,8 @@ import numpy as np
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import (CT_AGENT, CT_DOOR, CT_DRAGON, CT_KEY, CT_OBSTACLE, CT_PORTAL,
                          PHYSICS_DT, SUBSTEPS, rotated_box, rotation, square_walls)
-from .base import ArenaEnv, Option, camera_options, float_in, frame_options, int_in, is_bool
+from .base import ArenaEnv
+from .options import Option, camera_options, float_in, frame_options, int_in, is_bool
 
 ARENA_SIZE = 25.0  # side of the square arena, as Push Block (design notes: Dungeon Escape)
 WALL_THICKNESS = 1.0  # design: as Push Block
@@ -163,7 +164,7 @@ OPTIONS = {
                          "all ones while the observer carries it (the same in every frame)"),
     # two cameras per agent, yawed left and right (design notes: Cameras)
     **camera_options((33.0, -33.0)),
-    # controller, ego extent, heading markers and channels (hevbook.envs.base.frame_options)
+    # controller, ego extent, heading markers and channels (hevbook.envs.options.frame_options)
     **frame_options(),
 }
 

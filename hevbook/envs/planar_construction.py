@@ -92,7 +92,7 @@ difference between compared agents, but :meth:`PlanarConstructionEnv.agent_vecto
 ``randomize_colors``    False    new wall and floor colours at every step
 ``color_hues``          None     ``(lo, hi)``: random colours only of hues in ``[lo, hi)`` degrees
 ``controller``          None     ``"compass"`` or ``"turn"``; None: the frame's own
-                                 (:func:`~hevbook.envs.base.frame_options`)
+                                 (:func:`~hevbook.envs.options.frame_options`)
 ``ego_extent``          1.0      side of the ego grids as a fraction of the world grid's
 ``ego_extent_mode``     "mask"   ``"mask"`` (same cells, blank outside) or ``"finer"``
 ``heading_marker``      False    a square in front of every agent in the RL grids and state
@@ -115,7 +115,8 @@ import numpy as np
 
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import CT_PUCK, SUBSTEPS
-from .base import ArenaEnv, Option, camera_options, float_in, frame_options, int_in, is_bool
+from .base import ArenaEnv
+from .options import Option, camera_options, float_in, frame_options, int_in, is_bool
 
 ARENA_LENGTH = 70.0  # east-west, overall (design notes: Planar Construction)
 ARENA_WIDTH = 40.0  # north-south (design notes: Planar Construction)
@@ -316,7 +317,7 @@ OPTIONS = {
                          "None, or (lo, hi): random colours only of hues in [lo, hi) degrees"),
     # one forward camera per agent (design notes: Cameras)
     **camera_options((0.0,)),
-    # controller, ego extent and heading markers (hevbook.envs.base.frame_options)
+    # controller, ego extent and heading markers (hevbook.envs.options.frame_options)
     **frame_options(),
 }
 

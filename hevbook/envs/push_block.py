@@ -51,7 +51,8 @@ import numpy as np
 
 from ..sensors.grid import Channel, Footprints
 from ..sim.world import CT_BLOCK, CT_GOAL, SUBSTEPS, rotated_box, rotation, square_walls
-from .base import ArenaEnv, Option, camera_options, float_in, frame_options, int_in, is_bool
+from .base import ArenaEnv
+from .options import Option, camera_options, float_in, frame_options, int_in, is_bool
 
 ARENA_SIZE = 25.0  # side of the square arena (design notes: Cooperative Push Block)
 GOAL_DEPTH = 4.3  # depth of the goal strip along one wall
@@ -117,7 +118,7 @@ OPTIONS = {
                              "curricula"),
     # two cameras per agent, yawed left and right (design notes: Cameras)
     **camera_options((33.0, -33.0)),
-    # controller, ego extent, heading markers and channels (hevbook.envs.base.frame_options)
+    # controller, ego extent, heading markers and channels (hevbook.envs.options.frame_options)
     **frame_options(),
 }
 

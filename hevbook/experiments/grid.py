@@ -413,7 +413,7 @@ _COOP_WARMUP = ("coop_warmup",)
 #: with Dungeon Escape's has-key signal in a channel of its own in every frame
 #: (``key_signal="channel"``) and Planar Construction on ``few_pucks``, whose episodes the
 #: scripted team finishes. Push Block's rotated row is the robustness check, with the
-#: :data:`~hevbook.experiments.tables.MIN_SEEDS` seeds a verdict needs; Dungeon Escape's
+#: :data:`~hevbook.experiments.verdicts.MIN_SEEDS` seeds a verdict needs; Dungeon Escape's
 #: rotated arena is the first grid's row, every frame of it (its has-key signal drawn).
 FAIR_ROWS = {
     "ci": (FairRow("push_block-coop-fixed", "push_block", "coop", "fixed", 2_048, 4_096, 2,

@@ -3,13 +3,8 @@ intervals across seeds, the baselines, and one verdict per claim.
 
 Summaries read whatever results are in a results directory, from any machine, and never run
 anything. A cell's figure is the interquartile mean over its seeds with a 95 % stratified-
-bootstrap interval (:mod:`hevbook.marl.stats`); a comparison is decided only by intervals that
-do not overlap:
-
-* ``reproduced``: the world-centric interval is better than each other frame's, whole;
-* ``not reproduced``: some other frame's interval is better than the world-centric one, whole;
-* ``inconclusive``: anything else (overlapping intervals, or a cell with fewer than
-  :data:`MIN_SEEDS` finished seeds: with one or two runs an interval says nothing).
+bootstrap interval, and a comparison is decided only by intervals that do not overlap: the rule
+of :mod:`hevbook.experiments.verdicts`, whose ``VERDICTS`` are the three a comparison can reach.
 
 The paper's own figures are :data:`PAPER_TABLE2` and :data:`PAPER_TABLE3`.
 
@@ -30,9 +25,10 @@ import numpy as np
 
 from ..marl.convergence import ConvergenceRule, window_change
 from ..marl.evaluate import PAPER_UNIT
-from ..marl.stats import probability_of_improvement, stratified_bootstrap_ci
+from . import verdicts
 from .findings import no_team_learned
 from .run_specs import FRAMES, marl_column_name, marl_row_name
+from .verdicts import compare, explain, interval, overall, p_improvement
 
 #: Table 2 of the paper: HEV-CVT validation IoU (%), one model per cell.
 PAPER_TABLE2 = {"push_block": {"world": 96.94, "ego": 63.87, "ego_forward": 64.22},
@@ -47,12 +43,6 @@ PAPER_TABLE3 = {"push_block": {"world": (100.1, 40.6), "ego": (137.9, 53.5),
                                         "ego_forward": (239.8, 75.8)}}
 #: classes that stand still in every scene of an env (the map prior gets them right).
 STATIC_CLASSES = {"goal"}
-
-#: the three verdicts a comparison can reach.
-VERDICTS = ("reproduced", "not reproduced", "inconclusive")
-#: fewest seeds of a cell for a verdict.
-MIN_SEEDS = 3
-
 
 def load_results(results_dir: str, kind: str) -> list[dict]:
     """Every stored result of one kind under a results directory, in id order.
@@ -77,98 +67,6 @@ def load_results(results_dir: str, kind: str) -> list[dict]:
                 with open(os.path.join(dirpath, name)) as f:
                     out.append(json.load(f))
     return sorted(out, key=lambda r: r["id"])
-
-
-def interval(scores, seed: int = 0) -> dict:
-    """IQM and 95 % stratified-bootstrap interval of per-seed scores.
-
-    Args:
-        scores: one score per seed (``None`` entries are left out).
-        seed: seeds the bootstrap.
-
-    Returns:
-        ``{"iqm", "low", "high", "n", "runs"}``, or ``None`` without any score.
-    """
-    scores = np.asarray([s for s in scores if s is not None], dtype=np.float64)
-    if scores.size == 0:
-        return None
-    iqm, low, high = stratified_bootstrap_ci([scores], seed=seed)
-    return {"iqm": float(iqm), "low": float(low), "high": float(high), "n": int(scores.size),
-            "runs": scores.tolist()}
-
-
-def compare(world: dict | None, others: list[dict | None], higher_is_better: bool) -> str:
-    """The verdict of the world-centric interval against the other frames' (module docstring).
-
-    Args:
-        world: the world-centric cell's :func:`interval`.
-        others: the other frames' intervals (``None`` for a cell without runs).
-        higher_is_better: ``True`` for IoU, ``False`` for episode length.
-
-    Returns:
-        One of :data:`VERDICTS`.
-    """
-    cells = [world] + list(others)
-    if not others or any(c is None or c["n"] < MIN_SEEDS for c in cells):
-        return "inconclusive"
-
-    def better(a, b):  # a's interval wholly better than b's
-        return a["low"] > b["high"] if higher_is_better else a["high"] < b["low"]
-
-    if all(better(world, o) for o in others):
-        return "reproduced"
-    if any(better(o, world) for o in others):
-        return "not reproduced"
-    return "inconclusive"
-
-
-def _overall(verdicts: list[str]) -> str:
-    if verdicts and all(v == "reproduced" for v in verdicts):
-        return "reproduced"
-    if "not reproduced" in verdicts:
-        return "not reproduced"
-    return "inconclusive"
-
-
-def explain(world: dict | None, others: dict, higher_is_better: bool) -> str:
-    """Why :func:`compare` gives its verdict, in a few words.
-
-    Args:
-        world: the world-centric cell's :func:`interval`.
-        others: ``{name: interval or None}`` of what it is compared with (frames, the prior).
-        higher_is_better: ``True`` for IoU, ``False`` for episode length.
-
-    Returns:
-        A phrase: what is missing, which intervals overlap, or which side wins whole.
-    """
-    cells = {"world": world, **others}
-    missing = [n for n, c in cells.items() if c is None]
-    if missing:
-        return "no runs yet: " + ", ".join(missing)
-    few = [f"{n} {c['n']}" for n, c in cells.items() if c["n"] < MIN_SEEDS]
-    if few:
-        return f"seeds below the {MIN_SEEDS} needed: " + ", ".join(few)
-
-    def better(a, b):
-        return a["low"] > b["high"] if higher_is_better else a["high"] < b["low"]
-
-    verdict = compare(world, list(others.values()), higher_is_better)
-    if verdict == "reproduced":
-        return "the world-centric interval is better than " + ", ".join(others) + ", whole"
-    if verdict == "not reproduced":
-        return ", ".join(n for n, c in others.items() if better(c, world)) + \
-            " better than world-centric, whole intervals apart"
-    return "the world-centric interval overlaps " + ", ".join(
-        n for n, c in others.items() if not better(world, c))
-
-
-def _p_improvement(a: dict | None, b: dict | None, higher_is_better: bool) -> float | None:
-    if a is None or b is None:
-        return None
-    x, y = np.asarray(a["runs"]), np.asarray(b["runs"])
-    if not higher_is_better:
-        x, y = -x, -y
-    return float(probability_of_improvement([x], [y]))
 
 
 def perception_table(results: list[dict]) -> dict:
@@ -219,7 +117,7 @@ def perception_table(results: list[dict]) -> dict:
         row["verdict"] = compare(model.get("world"), others, higher_is_better=True)
         row["why"] = explain(model.get("world"), {f: model.get(f) for f in FRAMES if f != "world"},
                              True)
-        row["p_world_better"] = {f: _p_improvement(model.get("world"), model.get(f), True)
+        row["p_world_better"] = {f: p_improvement(model.get("world"), model.get(f), True)
                                  for f in FRAMES if f != "world"}
         moving = [c for c in row["classes"] if c not in STATIC_CLASSES]
         world = cells.get("world")
@@ -241,8 +139,8 @@ def perception_table(results: list[dict]) -> dict:
                                     for f in FRAMES if f != "world"}, True)}
         paper = PAPER_TABLE2.get(row["env"])
         row["paper"] = paper
-    return {"rows": rows, "claim": _overall([r["verdict"] for r in rows.values()]),
-            "moving_classes": _overall([m["world_beats_ego"] for r in rows.values()
+    return {"rows": rows, "claim": overall([r["verdict"] for r in rows.values()]),
+            "moving_classes": overall([m["world_beats_ego"] for r in rows.values()
                                         for m in r["moving"].values()]),
             "runs": len(results), "report": report_table(reported)}
 
@@ -294,7 +192,7 @@ def report_table(results: list[dict]) -> dict:
     held-out colours where a run has them; and, for the grounded model, the verdicts of each
     rule (``"all@0.4"``, ``"all@cal"``, ``"visible@0.4"``, ``"visible@cal"``): world-centric
     against both ego frames (pooled and per moving class) and world-centric against the map
-    prior per moving class, decided as :func:`compare` decides.
+    prior per moving class, decided as :func:`~hevbook.experiments.verdicts.compare` decides.
 
     Args:
         results: perception results (:func:`load_results`); those without a ``report`` are
@@ -336,10 +234,10 @@ def report_table(results: list[dict]) -> dict:
         row["verdicts"] = _report_verdicts(frames, row["classes"])
     headline = [r["verdicts"].get(HEADLINE_RULE) for r in rows.values()]
     headline = [v for v in headline if v is not None]
-    return {"rows": rows, "claim": _overall([v["verdict"] for v in headline]),
-            "moving_classes": _overall([m["world_beats_ego"] for v in headline
+    return {"rows": rows, "claim": overall([v["verdict"] for v in headline]),
+            "moving_classes": overall([m["world_beats_ego"] for v in headline
                                         for m in v["moving"].values()]),
-            "beats_prior": _overall([m["world_beats_prior"] for v in headline
+            "beats_prior": overall([m["world_beats_prior"] for v in headline
                                      for m in v["moving"].values()]),
             "runs": len(results)}
 
@@ -373,7 +271,7 @@ def _report_verdicts(frames: dict, classes) -> dict:
                              "why_ego": explain(w, frames_c, True)}
             out[f"{cells}@{t}"] = {"verdict": compare(world, list(others.values()), True),
                                    "why": explain(world, others, True),
-                                   "p_world_better": {f: _p_improvement(world, o, True)
+                                   "p_world_better": {f: p_improvement(world, o, True)
                                                       for f, o in others.items()},
                                    "moving": moving}
     return out
@@ -491,10 +389,10 @@ def marl_table(results: list[dict]) -> dict:
               if r["verdict"] is not None and r["arena"] == "rotated"]
     converged = [r["converged_verdict"] for r in fair_rows.values()
                  if r["converged_verdict"] is not None and r["arena"] != "rotated"]
-    return {"rows": rows, "claim": _overall(claim), "runs": len(results),
-            "fair": {"rows": fair_rows, "claim": _overall(primary),
-                     "converged_claim": _overall(converged),
-                     "robustness": _overall(robust), "runs": len(fair)}}
+    return {"rows": rows, "claim": overall(claim), "runs": len(results),
+            "fair": {"rows": fair_rows, "claim": overall(primary),
+                     "converged_claim": overall(converged),
+                     "robustness": overall(robust), "runs": len(fair)}}
 
 
 def _marl_rows(results: list[dict]) -> dict:
@@ -546,7 +444,7 @@ def _marl_rows(results: list[dict]) -> dict:
         row["why"] = (explain(length.get("world"), {f: length.get(f) for f in FRAMES
                                                     if f != "world"}, False)
                       if compared else None)
-        row["p_world_better"] = {f: _p_improvement(length.get("world"), length.get(f), False)
+        row["p_world_better"] = {f: p_improvement(length.get("world"), length.get(f), False)
                                  for f in FRAMES if f != "world"}
         if row["cap"] is not None:  # the verdict again, over the converged teams alone
             done = {f: c["converged_length"] for f, c in cells.items() if f in FRAMES}
@@ -554,7 +452,7 @@ def _marl_rows(results: list[dict]) -> dict:
                                                 [done.get(f) for f in FRAMES if f != "world"],
                                                 higher_is_better=False)
                                         if compared else None)
-        row["min_seeds"] = MIN_SEEDS  # the seeds a cell needs before the row is compared
+        row["min_seeds"] = verdicts.MIN_SEEDS  # the seeds a cell needs before the row is compared
         row["paper"] = PAPER_TABLE3.get(row["env"])
     return rows
 
@@ -670,8 +568,8 @@ def loop_reading(row: dict) -> list[str]:
     """What one env's closed loop says, decided by intervals only (as the tables' verdicts).
 
     Three questions, each answered only when the interval of its per-seed difference of
-    episode lengths lies wholly on one side of 0 and the env has :data:`MIN_SEEDS` seeds:
-    does acting on the predicted map cost decisions (``length_cost``); does the team use the
+    episode lengths lies wholly on one side of 0 and the env has
+    :data:`~hevbook.experiments.verdicts.MIN_SEEDS` seeds: does acting on the predicted map cost decisions (``length_cost``); does the team use the
     map at all, i.e. is it slower blind (``blind_cost``); and is the predicted map worth more
     than none (``predicted_vs_blind``).
 
@@ -682,8 +580,8 @@ def loop_reading(row: dict) -> list[str]:
         One sentence per question.
     """
     n = len(row["seeds"])
-    if n < MIN_SEEDS:
-        return [f"{n} team seed{'s' if n != 1 else ''}, below the {MIN_SEEDS} needed for a "
+    if n < verdicts.MIN_SEEDS:
+        return [f"{n} team seed{'s' if n != 1 else ''}, below the {verdicts.MIN_SEEDS} needed for a "
                 "reading"]
     price = {1: "acting on the predicted map costs decisions (interval above 0)",
              0: "no price of perception the interval can tell from 0",
