@@ -349,7 +349,7 @@ def _cmd_experiment(args) -> int:
         result = experiments.execute(args.kind, profile, args.run, work, results,
                                      threads=args.threads, progress=not args.no_progress,
                                      command="hevbook " + " ".join(args.argv))
-        stored = experiments.runner.result_path(
+        stored = experiments.storage.result_path(
             results, experiments.find_run(args.kind, profile, args.run))
         print(f"experiment {args.kind}: {args.run} finished; result in {stored}")
         return 0 if result else 1

@@ -27,7 +27,7 @@ psutil = pytest.importorskip("psutil")
 
 from hevbook import experiments  # noqa: E402
 from hevbook.data.format import MANIFEST_NAME  # noqa: E402
-from hevbook.experiments.runner import dataset_dir, run_log_path  # noqa: E402
+from hevbook.experiments.storage import dataset_dir, run_log_path  # noqa: E402
 
 HEAD, WORKER = "127.0.0.2", "127.0.0.3"
 RAY = os.path.join(os.path.dirname(sys.executable), "ray")
@@ -216,7 +216,7 @@ def test_two_ci_runs_go_through_the_cluster_one_killed_and_resumed_from_its_chec
     assert attempts[1]["found"]["model"]["dataset"] is True
     with open(team_log) as f:
         assert f.read() == trained
-    with open(experiments.runner.result_path(results, killed)) as f:
+    with open(experiments.storage.result_path(results, killed)) as f:
         result = json.load(f)
     assert result["team"]["retrained"] is False and result["retrain_seconds"] == 0
     assert set(result["variants"]) == {"ground_truth", "predicted", "blind"}

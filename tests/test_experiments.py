@@ -455,7 +455,7 @@ def _grounded_copy(result, target, seed, scale, grounding="estimated"):
 
 
 def test_a_grounded_run_is_scored_by_one_rule_beside_its_baselines(tmp_path):
-    from hevbook.experiments.runner import check_dataset_matches
+    from hevbook.experiments.storage import check_dataset_matches
 
     work, results = str(tmp_path / "work"), str(tmp_path / "results")
     run_id = "perception/push_block-fixed-short/world/grounded/seed0"
@@ -671,7 +671,7 @@ def test_the_grounded_loop_acts_on_a_model_of_short_episodes_of_the_teams_own_pr
     assert first.to_dict()["perception"]["grounding"] == "estimated"
     stored = os.path.join(os.path.dirname(__file__), "..", "results", "experiments", "book")
     for run in paper.values():
-        if os.path.isfile(experiments.runner.result_path(stored, run)):
+        if os.path.isfile(experiments.storage.result_path(stored, run)):
             assert experiments.read_result(stored, run) is not None, run.id
     # a loop run's model sees images only: no true-pose ceiling, no other frame's maps
     with pytest.raises(ValueError, match="grounding='true'.*allowed: 'none', 'estimated'"):
@@ -759,12 +759,12 @@ def test_the_command_lists_runs_estimates_and_refuses_bad_input(tmp_path, capsys
 
 def _store_finished(results, run):
     """A result file that read_result takes for ``run``'s."""
-    from hevbook.experiments.runner import _plain, result_path
+    from hevbook.experiments.storage import plain_json, result_path
 
     path = result_path(results, run)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "w") as f:
-        json.dump({"id": run.id, "run": _plain(run.to_dict())}, f)
+        json.dump({"id": run.id, "run": plain_json(run.to_dict())}, f)
 
 
 def test_ray_submits_the_unfinished_runs_with_a_cpu_a_thread_or_a_gpu_in_paper(tmp_path):

@@ -6,9 +6,9 @@ from .cost import (BOOK_BUDGET_CPU_HOURS, FAIR_BUDGET_CPU_HOURS, GROUNDED_BUDGET
 from .grid import (ABLATION_ROW, ABLATION_SEEDS, ABLATIONS, FAIR_ROWS, GROUNDED_EVERY_SEED,
                    FairRow, datasets, fair_marl_grid, find_run, grid, loop_grid, marl_grid,
                    perception_grid)
-from .runner import (default_results_dir, default_work_dir, ensure_dataset, execute,
-                     read_result, run_command, run_grid)
+from .runner import execute, run_command, run_grid
 from .run_specs import FRAMES, DatasetSpec, LoopRun, MarlRun, PerceptionRun
+from .storage import default_results_dir, default_work_dir, ensure_dataset, read_result
 from .tables import load_results, loop_table, marl_table, perception_table
 
 __all__ = ["ABLATION_ROW", "ABLATION_SEEDS", "ABLATIONS", "BOOK_BUDGET_CPU_HOURS",

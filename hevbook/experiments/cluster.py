@@ -41,8 +41,9 @@ from datetime import datetime, timezone
 
 from .grid import find_run
 from .run_specs import LoopRun, MarlRun, PerceptionRun
-from .runner import (default_results_dir, default_work_dir, loop_models_dir, read_result,
-                     result_path, run_command, run_log_path, unfinished_runs)
+from .runner import run_command, unfinished_runs
+from .storage import (default_results_dir, default_work_dir, loop_models_dir, read_result,
+                      result_path, run_log_path)
 
 #: the install hint shown when Ray is missing.
 INSTALL_HINT = "pip install 'hevbook[cluster]'"
@@ -184,7 +185,7 @@ def work_progress(run, work_dir: str) -> dict:
     from ..data.format import MANIFEST_NAME
     from ..marl.poca import CHECKPOINT, LOG
     from ..perception.train import CHECKPOINT_NAME, METRICS_NAME
-    from .runner import dataset_dir
+    from .storage import dataset_dir
 
     out = os.path.join(work_dir, run.id)
     if isinstance(run, LoopRun):
@@ -319,10 +320,11 @@ def run_grid_on_ray(kind: str, profile: str, address: str | None = None,
         address: the cluster (``HOST:PORT`` of its head, ``auto``, ``ray://HOST:PORT``); ``None``:
             ``$RAY_ADDRESS``, else the cluster last started on this machine, else a new one here.
         only: a glob on run ids, or ``None`` for all.
-        work_dir: the work directory (default :func:`~hevbook.experiments.runner.default_work_dir`),
-            passed to the workers as an absolute path.
+        work_dir: the work directory (default
+            :func:`~hevbook.experiments.storage.default_work_dir`), passed to the workers as an
+            absolute path.
         results_dir: the results directory the results land in (default
-            :func:`~hevbook.experiments.runner.default_results_dir`).
+            :func:`~hevbook.experiments.storage.default_results_dir`).
         threads: torch threads (and Ray CPUs) per run.
         retries: how many times a run whose worker or node died is submitted again.
         progress: a progress bar over the runs.

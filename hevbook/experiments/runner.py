@@ -6,18 +6,11 @@ checkpoint (the dataset recording, the training and the evaluation each pick up 
 stopped). :func:`run_grid` starts ``hevbook experiment KIND --run ID`` child processes, ``jobs``
 at a time, one torch thread each, and sends an interruption on to them, so they checkpoint.
 
-Where things go (both directories can be chosen):
-
-* the work directory (default ``runs/experiments/PROFILE``): datasets under ``data/``, training
-  runs (checkpoints, logs) under the run's id, a log file per run under ``logs/``;
-* the results directory (default ``results/experiments/PROFILE``): one JSON file per finished
-  run, ``ID.json``, holding the run's config, the commit and command that made it, its metrics,
-  its baselines and its compute, small enough to commit.
+Where things go, and how they are written, is :mod:`hevbook.experiments.storage`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import platform
@@ -29,176 +22,9 @@ from datetime import datetime, timezone
 
 from .grid import find_run, grid
 from .run_specs import LoopRun, MarlRun, PerceptionRun
-
-#: a result file's schema version (bump when its fields change meaning).
-RESULT_VERSION = 1
-
-
-def default_work_dir(profile: str) -> str:
-    """``runs/experiments/PROFILE``: checkpoints, datasets and logs of a grid.
-
-    Args:
-        profile: the grid's profile.
-    """
-    return os.path.join("runs", "experiments", profile)
-
-
-def default_results_dir(profile: str) -> str:
-    """``results/experiments/PROFILE``: the result files of a grid's finished runs.
-
-    Args:
-        profile: the grid's profile.
-    """
-    return os.path.join("results", "experiments", profile)
-
-
-def result_path(results_dir: str, run) -> str:
-    """Where a run's result file goes: ``RESULTS_DIR/ID.json``.
-
-    Args:
-        results_dir: the results directory.
-        run: a :class:`~hevbook.experiments.run_specs.PerceptionRun` or
-            :class:`~hevbook.experiments.run_specs.MarlRun`.
-    """
-    return os.path.join(results_dir, run.id + ".json")
-
-
-def read_result(results_dir: str, run) -> dict | None:
-    """The stored result of a run, or ``None`` when it has not finished (or was made by a run
-    of another config: a changed grid runs again).
-
-    Args:
-        results_dir: the results directory.
-        run: the run.
-    """
-    path = result_path(results_dir, run)
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        result = json.load(f)
-    return result if result.get("run") == _plain(run.to_dict()) else None
-
-
-def _plain(value):
-    """``value`` as standard JSON gives it back: tuples as lists, NaN and infinities (no
-    successful episode, say) as ``None``."""
-    import math
-
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if hasattr(value, "item"):  # numpy scalars
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def _write_json(path: str, obj: dict) -> None:
-    from ..data.format import write_atomic
-
-    text = json.dumps(_plain(obj), indent=1, allow_nan=False) + "\n"
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    write_atomic(path, lambda f: f.write(text.encode()))
-
-
-@contextlib.contextmanager
-def _file_lock(path: str):
-    """An exclusive lock on ``path`` (made if missing): runs that share a dataset wait for the
-    one recording it, on this machine or on a shared file system."""
-    import fcntl
-
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(path, "a") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
-def dataset_dir(work_dir: str, spec) -> str:
-    """Where a grid's dataset is recorded: ``WORK/data/NAME``.
-
-    Args:
-        work_dir: the work directory.
-        spec: the :class:`~hevbook.experiments.run_specs.DatasetSpec`.
-
-    Returns:
-        The dataset directory.
-    """
-    return os.path.join(work_dir, "data", spec.name)
-
-
-def ensure_dataset(spec, work_dir: str, progress: bool = False) -> str:
-    """Record a grid's dataset unless it is complete already (resuming a partial recording).
-
-    A complete dataset found there (recorded by another process, or placed there by hand) must
-    have been recorded as the spec says: the same env, options, policy, seeds, episodes, image
-    size, episode length and visibility (:func:`check_dataset_matches`).
-
-    Args:
-        spec: the :class:`~hevbook.experiments.run_specs.DatasetSpec`.
-        work_dir: the work directory (the dataset goes to its ``data/``).
-        progress: show the recorder's progress bar.
-
-    Returns:
-        The dataset directory.
-
-    Raises:
-        ValueError: a complete dataset there was recorded otherwise.
-    """
-    from ..data import record_dataset
-    from ..data.format import MANIFEST_NAME, read_manifest
-
-    path = dataset_dir(work_dir, spec)
-    with _file_lock(path + ".lock"):
-        manifest = os.path.join(path, MANIFEST_NAME)
-        if os.path.isfile(manifest) and read_manifest(path).get("complete"):
-            check_dataset_matches(spec, read_manifest(path), path)
-            return path
-        record_dataset(spec.env, spec.episodes, path, policy="heuristic", seed=spec.seed,
-                       resume=True, image_size=tuple(spec.image_size),
-                       env_options=spec.record_options(), progress=progress,
-                       episode_steps=spec.episode_steps, visibility=spec.visibility,
-                       visibility_occlusion=spec.occlusion)
-    return path
-
-
-def check_dataset_matches(spec, manifest: dict, path: str) -> None:
-    """Check that a recorded dataset is the one a spec describes.
-
-    Args:
-        spec: the :class:`~hevbook.experiments.run_specs.DatasetSpec`.
-        manifest: the dataset's manifest.
-        path: its directory (for the message).
-
-    Raises:
-        ValueError: naming each field that differs, with both values.
-    """
-    recorded_visibility = manifest.get("visibility") or None
-    want = {"env": spec.env, "policy": "heuristic", "seed": spec.seed,
-            "episodes_requested": spec.episodes, "image_size": list(spec.image_size),
-            "episode_steps": spec.episode_steps,
-            "visibility": bool(spec.visibility),
-            "occlusion": bool(spec.occlusion)}
-    got = {"env": manifest.get("env"), "policy": manifest.get("policy"),
-           "seed": manifest.get("seed"), "episodes_requested": manifest.get("episodes_requested"),
-           "image_size": list(manifest.get("image_size") or []),
-           "episode_steps": manifest.get("episode_steps"),
-           "visibility": recorded_visibility is not None,
-           "occlusion": bool(recorded_visibility and recorded_visibility.get("occlusion"))}
-    recorded_options = manifest.get("env_options", {})
-    for key, value in spec.record_options().items():
-        want[f"env_options.{key}"] = _plain(value)
-        got[f"env_options.{key}"] = recorded_options.get(key)
-    differ = [f"{k}: recorded {got[k]!r}, the grid wants {want[k]!r}" for k in want
-              if got[k] != want[k]]
-    if differ:
-        raise ValueError(f"the dataset at {path} is not the grid's {spec.name!r}: "
-                         + "; ".join(differ) + " (move it away to record it again)")
-
+from .storage import (RESULT_VERSION, dataset_dir, default_results_dir, default_work_dir,
+                      ensure_dataset, file_lock, loop_models_dir, plain_json, read_result,
+                      result_path, run_log_path, write_json)
 
 _STARTED_AT_COMMIT: dict = {}
 
@@ -215,7 +41,7 @@ def _started_commit() -> str | None:
 
 def _header(run, command: str | None) -> dict:
     return {"version": RESULT_VERSION, "id": run.id, "kind": run.kind, "profile": run.profile,
-            "run": _plain(run.to_dict()), "commit": _started_commit(), "command": command,
+            "run": plain_json(run.to_dict()), "commit": _started_commit(), "command": command,
             "host": {"machine": platform.machine(), "cpus": os.cpu_count(),
                      "python": platform.python_version()},
             "finished": datetime.now(timezone.utc).isoformat(timespec="seconds")}
@@ -275,7 +101,7 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
     report_data = (ensure_dataset(run.report, work_dir, progress=progress) if run.report
                    else None)
     config = perception_train_config(run, data, out, threads)
-    with _file_lock(out + ".lock"):  # closed-loop runs share one model: one trains it
+    with file_lock(out + ".lock"):  # closed-loop runs share one model: one trains it
         if not os.path.isfile(os.path.join(out, METRICS_NAME)):
             resume = os.path.isfile(os.path.join(out, "config.json"))
             result = train_perception(config, resume=resume, progress=progress)
@@ -328,9 +154,9 @@ def execute_perception(run: PerceptionRun, work_dir: str, results_dir: str, thre
     if report is not None:
         result["report"] = report
     if done is not None:
-        return _plain(dict(result, retrained=True))
-    _write_json(result_path(results_dir, run), result)
-    return _plain(result)
+        return plain_json(dict(result, retrained=True))
+    write_json(result_path(results_dir, run), result)
+    return plain_json(result)
 
 
 def perception_train_config(run: PerceptionRun, data: str, out: str, threads: int = 1):
@@ -521,7 +347,7 @@ def execute_marl(run: MarlRun, work_dir: str, results_dir: str, threads: int = 1
     config = POCAConfig(env=run.env, frame=run.frame, preset=run.preset,
                         env_options=run.env_options(), seed=run.seed, threads=threads,
                         **dict(run.settings))
-    with _file_lock(out + ".lock"):  # a closed-loop run may ask for the same team
+    with file_lock(out + ".lock"):  # a closed-loop run may ask for the same team
         done = stored()
         if done is not None:
             return done
@@ -602,7 +428,7 @@ def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
         rows = _log_rows(log, len(dict(run.settings).get("curriculum", ())) or 1)
         rule = ConvergenceRule()
         train["rule"] = json.loads(rule.to_json())
-        train["convergence"] = _plain(rule.check(rows))
+        train["convergence"] = plain_json(rule.check(rows))
         train["capped"] = not train["convergence"]["converged"]
         window = dict(run.settings).get("promote_window", POCAConfig.promote_window)
         train["steps_to_success"] = {f"{t:g}": steps_to_success(rows, t, min_episodes=window)
@@ -611,18 +437,9 @@ def _evaluate_marl(run, out, row, results_dir, threads, command, write=True):
                   episodes=episodes, eval_seed=EVAL_SEED, train=train,
                   eval_seconds=eval_seconds)
     if not write:
-        return _plain(dict(result, retrained=True))
-    _write_json(result_path(results_dir, run), result)
-    return _plain(result)
-
-
-def loop_models_dir(results_dir: str) -> str:
-    """Where the results of the closed-loop grid's perception models go (apart from Table 2's).
-
-    Args:
-        results_dir: the results directory.
-    """
-    return os.path.join(results_dir, "loop-models")
+        return plain_json(dict(result, retrained=True))
+    write_json(result_path(results_dir, run), result)
+    return plain_json(result)
 
 
 def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1,
@@ -700,8 +517,8 @@ def execute_loop(run: LoopRun, work_dir: str, results_dir: str, threads: int = 1
                   team={"id": run.team.id, "summary": team_result["summary"],
                         "retrained": "team" in retrained},
                   eval_seconds=eval_seconds, retrain_seconds=sum(retrained.values()))
-    _write_json(result_path(results_dir, run), result)
-    return _plain(result)
+    write_json(result_path(results_dir, run), result)
+    return plain_json(result)
 
 
 def execute(kind: str, profile: str, run_id: str, work_dir: str | None = None,
@@ -713,8 +530,8 @@ def execute(kind: str, profile: str, run_id: str, work_dir: str | None = None,
         kind: ``"perception"``, ``"marl"`` or ``"loop"``.
         profile: the grid's profile.
         run_id: the run's id.
-        work_dir: the work directory (default :func:`default_work_dir`).
-        results_dir: the results directory (default :func:`default_results_dir`).
+        work_dir: the work directory (default :func:`~hevbook.experiments.storage.default_work_dir`).
+        results_dir: the results directory (default :func:`~hevbook.experiments.storage.default_results_dir`).
         threads: torch threads.
         progress: show progress bars.
         command: the command line to record in the result.
@@ -755,17 +572,6 @@ def run_command(run, work_dir: str | None = None, results_dir: str | None = None
     return cmd
 
 
-def run_log_path(work_dir: str, run) -> str:
-    """Where a run's output goes when a scheduler of hevbook starts it: ``WORK/logs/ID.log``,
-    with the id's slashes as underscores (each start appends a header line to it).
-
-    Args:
-        work_dir: the work directory.
-        run: the run.
-    """
-    return os.path.join(work_dir, "logs", run.id.replace("/", "_") + ".log")
-
-
 def unfinished_runs(kind: str, profile: str, results_dir: str,
                     only: str | None = None) -> tuple[list, list[str]]:
     """The runs of a grid a scheduler still has to start, and the ids of those already done.
@@ -802,8 +608,8 @@ def run_grid(kind: str, profile: str, jobs: int = 1, only: str | None = None,
         profile: the grid's profile.
         jobs: runs at once.
         only: a glob on run ids, or ``None`` for all.
-        work_dir: the work directory (default :func:`default_work_dir`).
-        results_dir: the results directory (default :func:`default_results_dir`).
+        work_dir: the work directory (default :func:`~hevbook.experiments.storage.default_work_dir`).
+        results_dir: the results directory (default :func:`~hevbook.experiments.storage.default_results_dir`).
         threads: torch threads per run.
         progress: a progress bar over the runs.
 

@@ -774,7 +774,7 @@ def write_summary(results_dir: str, kind: str) -> dict:
     Returns:
         The table.
     """
-    from .runner import _write_json
+    from .storage import write_json
 
     results = load_results(results_dir, kind)
     if kind == "perception":
@@ -783,7 +783,7 @@ def write_summary(results_dir: str, kind: str) -> dict:
         table, md, stem = marl_table(results), marl_markdown, "table3"
     else:
         table, md, stem = loop_table(results), loop_markdown, "loop"
-    _write_json(os.path.join(results_dir, stem + ".json"), table)
+    write_json(os.path.join(results_dir, stem + ".json"), table)
     from ..data.format import write_atomic
 
     text = md(table)
