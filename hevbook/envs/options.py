@@ -108,7 +108,8 @@ def camera_options(yaws: tuple) -> dict[str, Option]:
 
 
 #: the two controllers: ``compass`` snaps to a compass heading and pushes (``MultiDiscrete([3,
-#: 3])``), ``turn`` turns, goes and strafes (``Discrete(7)``, :data:`EGO_ACTIONS`)
+#: 3])``), ``turn`` turns, goes and strafes (``Discrete(7)``,
+#: :data:`~hevbook.envs.base.EGO_ACTIONS`)
 CONTROLLERS = ("compass", "turn")
 #: how ``ego_extent`` shrinks what an ego grid covers: ``mask`` keeps its cells and blanks those
 #: outside the smaller window, ``finer`` keeps the cell count and shrinks the cells

@@ -76,7 +76,7 @@ def plain_json(value):
         value: a result, or any part of one (dicts, lists, tuples, numbers, numpy scalars).
 
     Returns:
-        The same value in plain Python types, as :func:`json.load` would read it back.
+        The same value in plain Python types, as ``json.load`` would read it back.
     """
     import math
 
