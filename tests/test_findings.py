@@ -47,9 +47,38 @@ def test_a_row_where_every_team_timed_out_is_no_comparison():
     assert "inconclusive" not in " ".join(told["found"])
     assert told["unlearned"] == ["planar_construction"]
     assert "in Planar Construction no team learned the task" in told["headline"]
-    # one team that finished a single episode has learned something
+    # a lucky episode in a hundred is not learning; a tenth of them is
     row["cells"]["ego"]["success"] = iv(0.0, 0.0, 0.01)
+    assert findings.no_team_learned(row)
+    assert "a success of 0.01 at most" in " ".join(
+        findings.marl_findings(marl_table({"planar_construction": row}))["found"])
+    row["cells"]["ego"]["success"] = iv(0.1, 0.1, findings.LEARNED_SUCCESS)
     assert not findings.no_team_learned(row)
+
+
+def test_a_race_of_timeouts_gets_no_verdict_of_its_intervals():
+    from hevbook.experiments import tables
+
+    # every world-centric team finishes one evaluation episode in a hundred, the others none:
+    # the world-centric lengths are wholly shorter, but they are timeouts all the same
+    results = [_fair_result(frame, seed, [150.0] * 99 + [60.0 if frame == "world" else 150.0],
+                            success=[False] * 99 + [frame == "world"])
+               for seed in range(5) for frame in ("world", "ego", "ego_forward")]
+    table = tables.marl_table(results)
+    row = table["fair"]["rows"]["push_block-coop-fixed"]
+    assert row["cells"]["world"]["length"]["high"] < row["cells"]["ego"]["length"]["low"]
+    assert findings.no_team_learned(row)
+    assert row["verdict"] == row["converged_verdict"] == "inconclusive"
+    assert "no frame's teams learned the task" in row["why"]
+    told = findings.fair_marl_findings(table)
+    assert told["verdict"] == "inconclusive"
+    assert any("no team learned the task at this budget" in f for f in told["found"])
+    assert "world-centric teams finish sooner" not in " ".join(told["found"])
+    # the same row with teams that learned is compared
+    learned = [_fair_result(frame, seed, [40.0 + 20 * (frame != "world")] * 10)
+               for seed in range(5) for frame in ("world", "ego", "ego_forward")]
+    assert tables.marl_table(learned)["fair"]["rows"]["push_block-coop-fixed"]["verdict"] == \
+        "reproduced"
 
 
 def test_fixed_and_rotated_arena_rows_are_put_side_by_side():

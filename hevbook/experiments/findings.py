@@ -26,6 +26,10 @@ ENV_TITLES = {"push_block": "Push Block", "dungeon_escape": "Dungeon Escape",
               "planar_construction": "Planar Construction"}
 #: how a frame is named in prose.
 FRAME_TITLES = {"world": "world-centric", "ego": "ego-centric", "ego_forward": "ego-forward"}
+#: the least evaluation success at which a frame's teams count as having learned a task
+#: (:func:`no_team_learned`): below a tenth nearly every episode is a timeout, and lengths a few
+#: decisions under the limit would be a race of timeouts, not of teams.
+LEARNED_SUCCESS = 0.1
 #: the summary files of a results directory: kind -> file name.
 SUMMARY_FILES = {"perception": "table2.json", "marl": "table3.json", "loop": "loop.json"}
 
@@ -95,16 +99,20 @@ def dataset_title(name: str, row: dict) -> str:
 
 
 def no_team_learned(row: dict) -> bool:
-    """Whether no team of a Table 3 row finished a single evaluation episode, in any frame.
+    """Whether no frame's teams of a Table 3 row learned the task: in every cell, the interval
+    of the evaluation success lies below :data:`LEARNED_SUCCESS`.
 
-    Such a row compares timeouts: every length is the step limit, and "inconclusive" would
-    suggest that more seeds could settle what is a budget too small to learn the task.
+    Such a row compares timeouts: nearly every length is the step limit, so a cell whose
+    teams were lucky in one episode of a hundred would look a few decisions quicker, and
+    "inconclusive" would suggest that more seeds could settle what is a budget too small to
+    learn the task (:func:`~hevbook.experiments.tables.marl_table` gives it no verdict of
+    its intervals).
 
     Args:
         row: a row of :func:`~hevbook.experiments.tables.marl_table`.
     """
     cells = row["cells"].values()
-    return bool(cells) and all(c["success"]["high"] == 0 for c in cells)
+    return bool(cells) and all(c["success"]["high"] < LEARNED_SUCCESS for c in cells)
 
 
 def _against(world: str, others: list[tuple[str, str]]) -> str:
@@ -174,10 +182,15 @@ def _frame_sentences(rows: dict) -> tuple[list[str], list[str], list[str]]:
         lengths = {f: c["length"] for f, c in row["cells"].items() if f in FRAMES}
         if no_team_learned(row):
             unlearned.append(name)
+            best = max(c["success"]["high"] for c in row["cells"].values())
+            ended = (f"no frame's team finished an evaluation episode, every episode ran to "
+                     f"the {row['limit']}-decision limit" if best == 0 else
+                     f"no frame's teams finished a tenth of their evaluation episodes (a "
+                     f"success of {best:.2f} at most), nearly every episode ran to the "
+                     f"{row['limit']}-decision limit")
             found.append(f"On {title}, no team learned the task at this budget "
-                         f"({row['steps']:,} agent steps): no frame's team finished an "
-                         f"evaluation episode, every episode ran to the {row['limit']}-decision "
-                         "limit, so the frames cannot be compared.")
+                         f"({row['steps']:,} agent steps): {ended}, so the frames cannot be "
+                         "compared.")
             continue
         if "world" not in lengths:
             continue

@@ -26,7 +26,7 @@ import numpy as np
 from ..marl.convergence import ConvergenceRule, window_change
 from ..marl.evaluate import PAPER_UNIT
 from . import verdicts
-from .findings import no_team_learned
+from .findings import LEARNED_SUCCESS, no_team_learned
 from .run_specs import FRAMES, marl_column_name, marl_row_name
 from .verdicts import compare, explain, interval, overall, p_improvement
 
@@ -356,7 +356,9 @@ def marl_table(results: list[dict]) -> dict:
     mean +- sd over the successful episodes of all seeds, the probability that world-centric
     teams finish sooner, verdicts; the fair table's rows (runs with a ``row``,
     :func:`~hevbook.experiments.grid.fair_marl_grid`) apart, under ``"fair"``, with their
-    ablation columns, convergence and learning speed.
+    ablation columns, convergence and learning speed. A row whose teams learned the task in no
+    frame (:func:`~hevbook.experiments.findings.no_team_learned`) reads ``"inconclusive"``,
+    whatever the intervals of its timeouts say.
 
     Args:
         results: MARL results (:func:`load_results`).
@@ -452,6 +454,12 @@ def _marl_rows(results: list[dict]) -> dict:
                                                 [done.get(f) for f in FRAMES if f != "world"],
                                                 higher_is_better=False)
                                         if compared else None)
+        if compared and no_team_learned(row):  # timeouts: no race of teams to call
+            row["verdict"] = "inconclusive"
+            row["why"] = (f"no frame's teams learned the task (evaluation success below "
+                          f"{LEARNED_SUCCESS} in every cell)")
+            if row["cap"] is not None:
+                row["converged_verdict"] = "inconclusive"
         row["min_seeds"] = verdicts.MIN_SEEDS  # the seeds a cell needs before the row is compared
         row["paper"] = PAPER_TABLE3.get(row["env"])
     return rows
@@ -755,8 +763,8 @@ def _marl_verdicts(rows: dict) -> list[str]:
             continue
         if no_team_learned(row):
             # every team timed out: no comparison, whatever the intervals of the timeouts say
-            lines.append(f"* {name}: **no team learned the task** at this budget (no frame's "
-                         "team finished an evaluation episode)")
+            lines.append(f"* {name}: **no team learned the task** at this budget (evaluation "
+                         f"success below {LEARNED_SUCCESS} in every cell)")
         else:
             lines.append(f"* {name}: **{row['verdict']}** ({row['why']})")
     return lines
