@@ -20,6 +20,7 @@ import os
 
 from ..marl.convergence import ConvergenceRule
 from .run_specs import FRAMES
+from .verdicts import better
 
 #: how an env is named in prose.
 ENV_TITLES = {"push_block": "Push Block", "dungeon_escape": "Dungeon Escape",
@@ -62,11 +63,6 @@ def _and(items: list[str]) -> str:
     if len(items) <= 1:
         return "".join(items)
     return ", ".join(items[:-1]) + " and " + items[-1]
-
-
-def _better(a: dict, b: dict, higher_is_better: bool) -> bool:
-    """Whether interval ``a`` is better than ``b``, whole."""
-    return a["low"] > b["high"] if higher_is_better else a["high"] < b["low"]
 
 
 def interval_text(iv: dict, scale: float = 1.0, digits: int = 1, unit: str = "") -> str:
@@ -204,7 +200,7 @@ def _frame_sentences(rows: dict) -> tuple[list[str], list[str], list[str]]:
                          f"so far; seeds: {seeds}, of the {need} a verdict needs).")
             continue
         faster = [FRAME_TITLES[f] for f in FRAMES if f in lengths and f != "world"
-                  and _better(lengths[f], lengths["world"], higher_is_better=False)]
+                  and better(lengths[f], lengths["world"], higher_is_better=False)]
         if row["verdict"] == "reproduced":
             found.append(f"On {title}, world-centric teams finish sooner, whole intervals apart "
                          f"({text} decisions).")
@@ -379,15 +375,15 @@ def fair_marl_findings(table: dict) -> dict:
                                  f"{interval_text(ref_won, digits=2)} of theirs in "
                                  f"{interval_text(b)} decisions.")
                 continue
-            if _better(a, b, higher_is_better=False):
+            if better(a, b, higher_is_better=False):
                 how = "finish sooner than"
-            elif _better(b, a, higher_is_better=False):
+            elif better(b, a, higher_is_better=False):
                 how = "finish later than"
             else:
                 how = "are not told apart from"
             fewer = (f"; they also finish fewer of their episodes (success "
                      f"{interval_text(won, digits=2)} against {interval_text(ref_won, digits=2)})"
-                     if _better(ref_won, won, higher_is_better=True) else "")
+                     if better(ref_won, won, higher_is_better=True) else "")
             ablations.append(f"On {_row_title(row)}, teams on {what} {how} "
                              f"{FRAME_TITLES[base]} teams ({interval_text(a)} against "
                              f"{interval_text(b)} decisions){fewer}.")

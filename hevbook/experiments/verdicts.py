@@ -42,6 +42,17 @@ def interval(scores, seed: int = 0) -> dict:
             "runs": scores.tolist()}
 
 
+def better(a: dict, b: dict, higher_is_better: bool) -> bool:
+    """Whether interval ``a`` is better than interval ``b``, whole (they do not overlap).
+
+    Args:
+        a: one cell's :func:`interval`.
+        b: the other's.
+        higher_is_better: ``True`` for IoU, ``False`` for episode length.
+    """
+    return a["low"] > b["high"] if higher_is_better else a["high"] < b["low"]
+
+
 def compare(world: dict | None, others: list[dict | None], higher_is_better: bool) -> str:
     """The verdict of the world-centric interval against the other frames' (module docstring).
 
@@ -57,12 +68,9 @@ def compare(world: dict | None, others: list[dict | None], higher_is_better: boo
     if not others or any(c is None or c["n"] < MIN_SEEDS for c in cells):
         return "inconclusive"
 
-    def better(a, b):  # a's interval wholly better than b's
-        return a["low"] > b["high"] if higher_is_better else a["high"] < b["low"]
-
-    if all(better(world, o) for o in others):
+    if all(better(world, o, higher_is_better) for o in others):
         return "reproduced"
-    if any(better(o, world) for o in others):
+    if any(better(o, world, higher_is_better) for o in others):
         return "not reproduced"
     return "inconclusive"
 
@@ -103,17 +111,14 @@ def explain(world: dict | None, others: dict, higher_is_better: bool) -> str:
     if few:
         return f"seeds below the {MIN_SEEDS} needed: " + ", ".join(few)
 
-    def better(a, b):
-        return a["low"] > b["high"] if higher_is_better else a["high"] < b["low"]
-
     verdict = compare(world, list(others.values()), higher_is_better)
     if verdict == "reproduced":
         return "the world-centric interval is better than " + ", ".join(others) + ", whole"
     if verdict == "not reproduced":
-        return ", ".join(n for n, c in others.items() if better(c, world)) + \
+        return ", ".join(n for n, c in others.items() if better(c, world, higher_is_better)) + \
             " better than world-centric, whole intervals apart"
     return "the world-centric interval overlaps " + ", ".join(
-        n for n, c in others.items() if not better(world, c))
+        n for n, c in others.items() if not better(world, c, higher_is_better))
 
 
 def p_improvement(a: dict | None, b: dict | None, higher_is_better: bool) -> float | None:
