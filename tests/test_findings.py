@@ -233,6 +233,35 @@ def test_the_fair_table_is_told_apart_with_its_speed_caps_and_ablations():
     assert empty["found"] == [] and empty["verdict"] == "inconclusive"
 
 
+def test_without_a_fair_rotated_row_the_first_grids_rotated_rows_are_the_check():
+    from hevbook.experiments import tables
+
+    def first_grid(frame, seed, lengths):  # a first-grid run: no fair row, the arena rotated
+        r = _fair_result(frame, seed, lengths, arena="rotated")
+        r["run"] = {k: v for k, v in r["run"].items() if k not in ("row", "variant", "cap")}
+        return r
+
+    frames = (("world", 40), ("ego", 60), ("ego_forward", 61))
+    fixed = [_fair_result(frame, seed, [base + seed, base + 2])
+             for seed in range(3) for frame, base in frames]
+    rotated = [first_grid(frame, seed, [base + seed, base + 2]) for seed in range(3)
+               for frame, base in (("world", 70), ("ego", 30), ("ego_forward", 31))]
+    table = tables.marl_table(fixed + rotated)
+    assert table["rows"]["push_block"]["verdict"] == "not reproduced"
+    assert table["fair"]["claim"] == "reproduced"
+    assert table["fair"]["robustness"] == "not reproduced"
+    assert table["fair"]["robustness_from"] == "first grid"
+    assert "on the rotated rows (the first grid's, every frame trained for a fixed budget): " \
+           "**not reproduced**" in tables.fair_markdown(table["fair"])
+    # a fair rotated row, once it has runs, is the check instead
+    fair_rotated = [_fair_result(frame, seed, [base + seed, base + 2], arena="rotated")
+                    for seed in range(3) for frame, base in frames]
+    table = tables.marl_table(fixed + rotated + fair_rotated)
+    assert table["fair"]["robustness"] == "reproduced"
+    assert table["fair"]["robustness_from"] == "fair"
+    assert "(the first grid's" not in tables.fair_markdown(table["fair"])
+
+
 def test_the_intro_leads_table3_with_the_fair_verdict_once_a_primary_row_has_runs():
     from pathlib import Path
 

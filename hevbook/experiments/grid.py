@@ -412,9 +412,11 @@ _COOP_WARMUP = ("coop_warmup",)
 #: the paper's setting (the arena fixed; Planar Construction's stadium has nothing to rotate),
 #: with Dungeon Escape's has-key signal in a channel of its own in every frame
 #: (``key_signal="channel"``) and Planar Construction on ``few_pucks``, whose episodes the
-#: scripted team finishes. Push Block's rotated row is the robustness check, with the
-#: :data:`~hevbook.experiments.verdicts.MIN_SEEDS` seeds a verdict needs; Dungeon Escape's
-#: rotated arena is the first grid's row, every frame of it (its has-key signal drawn).
+#: scripted team finishes. The rotated arena's robustness check is the first grid's rows,
+#: every frame of Push Block ``tiny`` and of Dungeon Escape, trained for a fixed budget: a
+#: rotated ``coop`` row, three seeds a frame, would cost about 5.5 CPU-hours (the cost model
+#: with the fixed row's steps) where the fair table's budget had about 1.7 left after the
+#: ablations (design notes, "the rotated arena's check").
 FAIR_ROWS = {
     "ci": (FairRow("push_block-coop-fixed", "push_block", "coop", "fixed", 2_048, 4_096, 2,
                    _COOP_SHAPING, _COOP_WARMUP),
@@ -426,10 +428,7 @@ FAIR_ROWS = {
              FairRow("dungeon_escape-fixed", "dungeon_escape", "book", "fixed",
                      FAIR_STEPS["dungeon_escape"], FAIR_CAPS["dungeon_escape"], 5, _KEY_CHANNEL),
              FairRow("planar_construction-few_pucks", "planar_construction", "few_pucks", "none",
-                     FAIR_STEPS["planar_construction"], FAIR_CAPS["planar_construction"], 5),
-             FairRow("push_block-coop-rotated", "push_block", "coop", "rotated",
-                     FAIR_STEPS["push_block"], FAIR_CAPS["push_block"], 3, _COOP_SHAPING,
-                     _COOP_WARMUP)),
+                     FAIR_STEPS["planar_construction"], FAIR_CAPS["planar_construction"], 5)),
     "paper": (FairRow("push_block-fixed", "push_block", None, "fixed", 15_000_000, 30_000_000, 5),
               FairRow("dungeon_escape-fixed", "dungeon_escape", None, "fixed", 20_000_000,
                       40_000_000, 5, _KEY_CHANNEL),

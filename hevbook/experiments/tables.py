@@ -367,7 +367,9 @@ def marl_table(results: list[dict]) -> dict:
         ``{"rows": {cell: {"env", "preset", "cells": {frame: ...}, "verdict", ...}},
         "claim": verdict, "runs": n, "fair": {"rows": {...}, "claim": verdict over the
         primary rows (the arena fixed), "converged_claim": the same over their converged
-        teams alone, "robustness": verdict over the rotated rows}}``. A fair row also gives
+        teams alone, "robustness": verdict over the rotated rows, "robustness_from":
+        ``"fair"``, or ``"first grid"`` where the fair results have no rotated row and the
+        first grid's rotated rows (trained for a fixed budget) give it}}``. A fair row also gives
         ``converged_verdict``, its verdict over the converged teams alone, and its cells
         (``frame`` or ``frame-ablation``) also give ``capped`` (the seeds whose run
         reached its cap before its training success went flat), ``agent_steps`` and
@@ -389,12 +391,20 @@ def marl_table(results: list[dict]) -> dict:
                if r["verdict"] is not None and r["arena"] != "rotated"]
     robust = [r["verdict"] for r in fair_rows.values()
               if r["verdict"] is not None and r["arena"] == "rotated"]
+    robust_from = "fair"
+    if not any(r["arena"] == "rotated" for r in fair_rows.values()):
+        # the book's fair grid has no rotated row (grid.FAIR_ROWS): the first grid's rotated
+        # rows, every frame at a fixed budget, are the robustness check
+        robust = [r["verdict"] for r in rows.values()
+                  if r["verdict"] is not None and r["arena"] == "rotated"]
+        robust_from = "first grid"
     converged = [r["converged_verdict"] for r in fair_rows.values()
                  if r["converged_verdict"] is not None and r["arena"] != "rotated"]
     return {"rows": rows, "claim": overall(claim), "runs": len(results),
             "fair": {"rows": fair_rows, "claim": overall(primary),
                      "converged_claim": overall(converged),
-                     "robustness": overall(robust), "runs": len(fair)}}
+                     "robustness": overall(robust), "robustness_from": robust_from,
+                     "runs": len(fair)}}
 
 
 def _marl_rows(results: list[dict]) -> dict:
@@ -730,8 +740,10 @@ def fair_markdown(fair: dict) -> str:
                          f"{_fmt(cell['agent_steps'], 1e-3, 0)} | " + " | ".join(speed)
                          + " |")
     lines += ["", f"Claim on the primary rows (arena fixed): **{fair['claim']}**, over their "
-              f"converged teams alone: **{fair['converged_claim']}**; on the rotated rows: "
-              f"**{fair['robustness']}**.", ""]
+              f"converged teams alone: **{fair['converged_claim']}**; on the rotated rows"
+              + (" (the first grid's, every frame trained for a fixed budget)"
+                 if fair.get("robustness_from") == "first grid" else "")
+              + f": **{fair['robustness']}**.", ""]
     lines += _marl_verdicts(fair["rows"])
     return "\n".join(lines) + "\n"
 
