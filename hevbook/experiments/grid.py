@@ -414,8 +414,8 @@ _COOP_WARMUP = ("coop_warmup",)
 #: (``key_signal="channel"``) and Planar Construction on ``few_pucks``, whose episodes the
 #: scripted team finishes. The rotated arena's robustness check is the first grid's rows,
 #: every frame of Push Block ``tiny`` and of Dungeon Escape, trained for a fixed budget: a
-#: rotated ``coop`` row, three seeds a frame, would cost about 5.5 CPU-hours (the cost model
-#: with the fixed row's steps) where the fair table's budget had about 1.7 left after the
+#: rotated ``coop`` row, three seeds a frame, would cost 5.5 to 7 CPU-hours (the fixed row's
+#: agent steps) where the fair table's budget had under 2 left after its primary rows and
 #: ablations (design notes, "the rotated arena's check").
 FAIR_ROWS = {
     "ci": (FairRow("push_block-coop-fixed", "push_block", "coop", "fixed", 2_048, 4_096, 2,
