@@ -73,7 +73,7 @@ def test_no_page_announces_an_existing_chapter_as_coming(docname):
 
 
 def test_stale_announcement_is_caught():
-    # the intro as it was before issue 22: chapters 6 and 7 listed as "(coming)"
+    # an earlier intro: chapters 6 and 7 listed as "(coming)"
     text = ("## Chapters\n\n1. {doc}`01_environments`: the three games.\n"
             "6. Results: the paper's two tables, rebuilt with several seeds (coming).\n"
             "7. Closing the loop: agents that act on the predicted map (coming).\n")

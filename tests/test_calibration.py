@@ -91,7 +91,7 @@ def test_select_thresholds_takes_the_best_and_the_first_on_a_tie():
 # -- the map prior goes through the same choice ---------------------------------------------------
 
 def _old_prior_thresholds(dataset):
-    """MapPrior.fit's thresholds as the code computed them before issue 20 (the reference)."""
+    """MapPrior.fit's thresholds as an earlier version of the code computed them (the reference)."""
     total = sum(dataset[i]["target"].double() for i in range(len(dataset)))
     n = len(dataset)
     mean = total / n

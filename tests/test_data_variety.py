@@ -1,5 +1,5 @@
 """Visibility masks, short episodes, whole-dataset shuffling, the east-west flip, and reading
-datasets of schema version 1 (issue 20's data building blocks)."""
+datasets of schema version 1 (the grounded grid's data building blocks)."""
 
 import json
 

@@ -76,7 +76,7 @@ def test_the_grids_hold_the_settings_the_tables_need():
     paper = experiments.grid("marl", "paper")
     assert all(r.preset is None for r in paper) and min(r.steps for r in paper) >= 15_000_000
     # the estimate from measured run times: the first grids over the 20 CPU-hours planned, by
-    # at most a quarter; the grounded grid and the grounded loop counted apart (issue 20's)
+    # at most a quarter; the grounded grid and the grounded loop counted apart
     cost = experiments.grid_cost("book")
     assert cost["total_cpu_hours"] - cost["cpu_hours"]["grounded"] \
         - cost["cpu_hours"]["loop_grounded"] - cost["cpu_hours"]["marl_fair"] \
@@ -109,7 +109,7 @@ def test_the_grids_hold_the_settings_the_tables_need():
     assert experiments.training_cost(lead) == pytest.approx(4000 * 0.78)
     assert experiments.scoring_cost(lead) == pytest.approx(4000 * measured["score_sample_s"])
     assert experiments.scoring_cost(pb) == 0.0  # the first grid scores during training
-    # issue 20's grids within its 25 CPU-hours by the cost model
+    # the grounded grids within their 25 CPU-hours by the cost model
     assert cost["cpu_hours"]["grounded"] + cost["cpu_hours"]["loop_grounded"] <= \
         experiments.GROUNDED_BUDGET_CPU_HOURS
     assert cost["cpu_hours"]["marl"] == pytest.approx(
@@ -170,7 +170,7 @@ def test_the_fair_table_plays_every_frame_on_one_arena_until_flat_first_row_firs
         assert cost["runs"]["marl_fair"] == len(fair)
         assert cost["cpu_hours"]["marl_fair"] == pytest.approx(
             sum(map(experiments.training_cost, fair)) / 3600)
-        # issue 21's budget holds at the nominal steps; the caps bound it from above
+        # the fair table's budget holds at the nominal steps; the caps bound it from above
         assert cost["cpu_hours"]["marl_fair"] <= experiments.FAIR_BUDGET_CPU_HOURS
         assert cost["marl_fair_at_cap_cpu_hours"] >= cost["cpu_hours"]["marl_fair"]
     with pytest.raises(ValueError, match="cap 10 is below its 100 steps"):

@@ -141,7 +141,7 @@ def _fraction(x) -> str | None:
 
 def frame_options() -> dict[str, Option]:
     """The options every env shares for separating what a frame sees from how agents move
-    (issue 21's ablations); their defaults keep each frame's own controller and full grids.
+    (the fair Table 3's ablations); their defaults keep each frame's own controller and full grids.
 
     * ``controller``: ``None`` pairs the controller with the frame (``compass`` for ``world``,
       ``turn`` for ``ego`` and ``ego_forward``); ``"compass"`` or ``"turn"`` sets it, and the

@@ -335,10 +335,10 @@ PRESETS = {
     "book": {"min_pucks": 2, "max_pucks": 4, "distance_threshold": 8.0, "max_steps": 300,
              "shaping": 0.5},
     # ``book`` with episodes a trained team can finish, so that episode length compares the
-    # frames (issue 21): one or two pucks (two or three target points) and 500 decisions. No
-    # team trained on ``book`` finished one of 1,500 evaluation episodes; here the scripted team
-    # places every puck of seeds 0-19 in 115 decisions on average (world frame) and a random
-    # team none in 500.
+    # frames in the fair Table 3: one or two pucks (two or three target points) and 500
+    # decisions. No team trained on ``book`` finished one of 1,500 evaluation episodes; here the
+    # scripted team places every puck of seeds 0-19 in 115 decisions on average (world frame)
+    # and a random team none in 500.
     "few_pucks": {"min_pucks": 1, "max_pucks": 2, "distance_threshold": 8.0, "max_steps": 500,
                   "shaping": 0.5},
     **{f"stage{k}": curriculum(k) for k in range(len(CURRICULUM))},

@@ -141,7 +141,7 @@ PRESETS = {
     # minute: a 12 x 12 arena, 2 agents, one size-1 block at most 1 from the goal, 50 decisions.
     "tiny": {"arena_size": 12.0, "goal_depth": 3.0, "n_agents": 2, "block_counts": (1, 0, 0),
              "max_steps": 50, "block_goal_gap": 1.0},
-    # A task that needs cooperation, for Table 3 (issue 21): 3 agents, a size-2 block (two of
+    # A task that needs cooperation, for the fair Table 3: 3 agents, a size-2 block (two of
     # them must push it together) and a size-1 block, both at most 1 from the goal, in a
     # 15 x 15 arena (the smallest that fits five objects' spawn clearances), 150 decisions.
     # The scripted team finishes it (arena fixed, seeds 0-29): 30 of 30 in 46.0 decisions on

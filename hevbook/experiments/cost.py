@@ -101,9 +101,9 @@ def scoring_cost(run: PerceptionRun) -> float:
 
 #: the CPU-hours the ``book`` grid was meant to fit in (on this project's 2-core machine).
 BOOK_BUDGET_CPU_HOURS = 20.0
-#: the CPU-hours issue 20 allows the grounded grid's new runs (training and recording).
+#: the CPU-hours the grounded grid's new runs may spend (training and recording).
 GROUNDED_BUDGET_CPU_HOURS = 25.0
-#: the CPU-hours issue 21 allows the fair Table 3's runs
+#: the CPU-hours the fair Table 3's runs may spend
 #: (:func:`~hevbook.experiments.grid.fair_marl_grid`).
 FAIR_BUDGET_CPU_HOURS = 25.0
 
@@ -123,8 +123,8 @@ def grid_cost(profile: str) -> dict:
         recording), ``loop`` (the closed loop on the paper variant's maps: its models and its
         play), ``loop_grounded`` (the same teams on the grounded models' maps: those models,
         their scoring and recordings, and the play; counted apart, as ``grounded`` is, being
-        issue 20's), ``marl`` (the first Table 3), ``marl_fair``
-        (:func:`~hevbook.experiments.grid.fair_marl_grid` at its nominal steps; issue 21's) and
+        the grounded grid's), ``marl`` (the first Table 3), ``marl_fair``
+        (:func:`~hevbook.experiments.grid.fair_marl_grid` at its nominal steps) and
         ``datasets`` (every other recording). ``runs`` also counts ``loop``, ``loop_grounded`` and ``marl_fair``
         runs (``marl`` counts both MARL grids). ``marl_fair_at_cap_cpu_hours`` is the fair
         grid's cost if every run went to its cap: the bound on it.

@@ -408,7 +408,7 @@ _KEY_CHANNEL = (("key_signal", "channel"),)
 #: (world frame, seed 0, arena fixed) no team finished an episode in 0.83 M and 0.46 M agent steps
 _COOP_SHAPING = (("shaping", 0.5),)
 _COOP_WARMUP = ("coop_warmup",)
-#: the fair Table 3's rows (issue 21), per profile (:class:`FairRow`). The primary rows are in
+#: the fair Table 3's rows, per profile (:class:`FairRow`). The primary rows are in
 #: the paper's setting (the arena fixed; Planar Construction's stadium has nothing to rotate),
 #: with Dungeon Escape's has-key signal in a channel of its own in every frame
 #: (``key_signal="channel"``) and Planar Construction on ``few_pucks``, whose episodes the

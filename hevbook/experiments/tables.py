@@ -8,7 +8,7 @@ of :mod:`hevbook.experiments.verdicts`, whose ``VERDICTS`` are the three a compa
 
 The paper's own figures are :data:`PAPER_TABLE2` and :data:`PAPER_TABLE3`.
 
-Table 2 again (:func:`report_table`, issue 20) reads the runs that were scored on a report
+Table 2 again (:func:`report_table`, the grounded grid) reads the runs that were scored on a report
 dataset by the one rule of :func:`hevbook.perception.calibration.score_predictor`: per dataset,
 frame and class, the grounded model beside the paper's variant and the true-pose ceiling, the
 map prior and the empty map, at 0.4 and at calibrated thresholds, on all cells and on visible
