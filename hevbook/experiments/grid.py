@@ -414,7 +414,7 @@ _COOP_WARMUP = ("coop_warmup",)
 #: (``key_signal="channel"``) and Planar Construction on ``few_pucks``, whose episodes the
 #: scripted team finishes. The rotated arena's robustness check is the first grid's rows,
 #: every frame of Push Block ``tiny`` and of Dungeon Escape, trained for a fixed budget: a
-#: rotated ``coop`` row, three seeds a frame, would cost 5.5 to 7 CPU-hours (the fixed row's
+#: rotated ``coop`` row, three seeds a frame, would cost 5.5 to 7.6 CPU-hours (the fixed row's
 #: agent steps) where the fair table's budget had under 2 left after its primary rows and
 #: ablations (design notes, "the rotated arena's check").
 FAIR_ROWS = {
