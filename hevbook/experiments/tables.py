@@ -389,15 +389,12 @@ def marl_table(results: list[dict]) -> dict:
     claim = [r["verdict"] for r in rows.values() if r["verdict"] is not None]
     primary = [r["verdict"] for r in fair_rows.values()
                if r["verdict"] is not None and r["arena"] != "rotated"]
-    robust = [r["verdict"] for r in fair_rows.values()
+    # the robustness check: the fair table's rotated rows; where it has none (the book's,
+    # grid.FAIR_ROWS), the first grid's, every frame trained for a fixed budget
+    robust_from = "fair" if any(r["arena"] == "rotated" for r in fair_rows.values()) \
+        else "first grid"
+    robust = [r["verdict"] for r in (fair_rows if robust_from == "fair" else rows).values()
               if r["verdict"] is not None and r["arena"] == "rotated"]
-    robust_from = "fair"
-    if not any(r["arena"] == "rotated" for r in fair_rows.values()):
-        # the book's fair grid has no rotated row (grid.FAIR_ROWS): the first grid's rotated
-        # rows, every frame at a fixed budget, are the robustness check
-        robust = [r["verdict"] for r in rows.values()
-                  if r["verdict"] is not None and r["arena"] == "rotated"]
-        robust_from = "first grid"
     converged = [r["converged_verdict"] for r in fair_rows.values()
                  if r["converged_verdict"] is not None and r["arena"] != "rotated"]
     return {"rows": rows, "claim": overall(claim), "runs": len(results),
