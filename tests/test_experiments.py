@@ -26,11 +26,22 @@ def test_grids_list_every_cell_once_push_block_first_seed_by_seed(profile):
     # one model per env of the loop and variant (the paper's, the grounded one), and one
     # grounded model for the teams trained with the arena fixed
     fixed = [r for r in loop if r.team.arena == "fixed"]
-    assert len({r.perception.id for r in loop}) == 2 * len(LOOP_ENVS[profile]) + len(
-        {r.env for r in fixed})
+    grounded_envs, rotated_seeds, fixed_seeds = experiments.GROUNDED_LOOP[profile]
+    team_seeds = sorted({r.seed for r in experiments.grid("marl", profile)})
+
+    def first(count):  # the first team seeds, every one for None
+        return team_seeds if count is None else team_seeds[:count]
+
+    assert len({r.perception.id for r in loop}) == len(LOOP_ENVS[profile]) + len(
+        set(grounded_envs) & set(LOOP_ENVS[profile])) + len({r.env for r in fixed})
     assert fixed and all(r.variant == "grounded" for r in fixed)
+    assert {r.env for r in fixed} <= set(grounded_envs)
+    assert sorted(r.team.seed for r in fixed if r.env == "push_block") == first(fixed_seeds)
+    # the grounded loops in the rotated arena: the paper variant's teams, of the envs and first
+    # seeds the profile gives them
     assert [r.id for r in loop if r.variant == "grounded" and r not in fixed] == [
-        r.id.replace("/seed", "/grounded/seed") for r in loop if r.variant == "paper"]
+        r.id.replace("/seed", "/grounded/seed") for r in loop if r.variant == "paper"
+        and r.env in grounded_envs and r.team.seed in first(rotated_seeds)]
     assert len({r.id for r in loop}) == len(loop)
     assert all("shaping" not in r.perception.dataset.options for r in loop)
     grounded = grounded_grid(profile)
@@ -54,6 +65,11 @@ def test_grids_list_every_cell_once_push_block_first_seed_by_seed(profile):
                     kind != "grounded" or r.dataset.name == cell)]
                 assert seeds == sorted(seeds)
             frames = {r.frame if kind == "marl" else r.target for r in runs if r.env == env}
+            if kind == "grounded":  # every frame, but for the cells the profile leaves out
+                specs = experiments.datasets(profile)
+                left_out = experiments.GROUNDED_LEFT_OUT[profile]
+                assert not {(r.dataset.name, r.target) for r in runs} & set(left_out)
+                frames |= {t for n, t in left_out if specs[n].env == env}
             assert frames == set(experiments.FRAMES)
     if profile != "ci":  # enough seeds for an interval
         assert len({r.seed for r in experiments.grid("marl", profile)}) >= 5
@@ -83,13 +99,15 @@ def test_the_grids_hold_the_settings_the_tables_need():
         <= 1.25 * experiments.BOOK_BUDGET_CPU_HOURS
     loop = experiments.grid("loop", "book")
     grounded_loop = [r for r in loop if r.variant == "grounded"]
-    assert (cost["runs"]["loop"], cost["runs"]["loop_grounded"]) == (25, 15)
+    # the paper variant's 10 loops; the grounded loops on Push Block only: the rotated arena's
+    # first team and the fixed arena's first three
+    assert (cost["runs"]["loop"], cost["runs"]["loop_grounded"]) == (14, 4)
     models = {r.perception.id: r.perception for r in grounded_loop}
-    # Push Block (arena rotated and fixed), Dungeon Escape: trained once each
-    assert len(models) == 3
+    # Push Block, arena rotated and fixed: trained once each
+    assert len(models) == 2
     limits = {"push_block": 50, "dungeon_escape": 600}  # tiny's limit, the env's own
     samples = sum(d.episodes * d.decisions for m in models.values() for d in (m.dataset, m.report))
-    assert samples == 3 * (2000 + 400) * 10
+    assert samples == 2 * (2000 + 400) * 10
     pb, pc = (next(r for r in perception if r.env == e and r.steps == 3000)
               for e in ("push_block", "planar_construction"))
     measured = importlib.import_module("hevbook.experiments.cost")._COST
@@ -413,7 +431,7 @@ def test_the_grounded_grid_answers_its_question_first_and_leaves_the_old_ids_alo
             if d is not r:
                 assert r.seed + r.episodes <= d.seed or d.seed + d.episodes <= r.seed, (r, n)
     # no east-west flip where a mirrored scene is not one the env draws
-    dungeon = [r for r in grounded if r.env == "dungeon_escape"]
+    dungeon = [r for r in grounded_grid("ci") if r.env == "dungeon_escape"]
     assert {r.dataset.options["rotate_arena"] for r in dungeon} == {False, True}
     assert all("flip_east_west" not in dict(r.settings) for r in dungeon)
     planar = [r for r in grounded if r.env == "planar_construction"]
@@ -426,10 +444,14 @@ def test_the_grounded_grid_answers_its_question_first_and_leaves_the_old_ids_alo
     for name, target in every:
         assert sorted(r.seed for r in grounded if (r.dataset.name, r.target) == (name, target)
                       and r.grounding == "estimated") == [0, 1, 2]
+    # the book grid leaves out Dungeon Escape's rotated row and Planar Construction's
+    # ego_forward frame (one seed each)
     assert {r.dataset.name for r in grounded} == {
         "push_block-fixed-short", "push_block-rotated-short", "dungeon_escape-fixed-short",
-        "dungeon_escape-rotated-short", "planar_construction-short"}
-    assert len(grounded) == 5 + 2 * 2 + 1 + 6 + 3  # Planar Construction: seed 0 of each frame
+        "planar_construction-short"}
+    assert {(r.dataset.name, r.target) for r in grounded_grid("ci")} - {
+        (r.dataset.name, r.target) for r in grounded} == set(experiments.GROUNDED_LEFT_OUT["book"])
+    assert len(grounded) == 5 + 2 * 3 + 1 + 5 + 2
     with pytest.raises(ValueError, match="unknown grounding 'gps'"):
         experiments.PerceptionRun("ci", spec, "world", 0, 4, grounding="gps")
     with pytest.raises(ValueError, match="needs episode_steps"):
@@ -625,9 +647,8 @@ def test_the_grounded_loop_acts_on_a_model_of_short_episodes_of_the_teams_own_pr
     # seed by seed, the paper variant's run first (its ids as before)
     assert [r.id for r in loop[:3]] == ["loop/push_block/seed0", "loop/push_block/grounded/seed0",
                                         "loop/push_block/seed1"]
-    assert [r.id for r in grounded] == [f"loop/{env}/grounded/seed{k}"
-                                        for env in ("push_block", "dungeon_escape")
-                                        for k in range(5)]
+    # the book grid: Push Block only, the rotated arena's first team (GROUNDED_LOOP)
+    assert [r.id for r in grounded] == ["loop/push_block/grounded/seed0"]
     first, twin = grounded[0], paper["loop/push_block/seed0"]
     assert first.team == twin.team and first.episodes == twin.episodes  # the same teams
     model, spec, report = first.perception, first.perception.dataset, first.perception.report
@@ -644,14 +665,15 @@ def test_the_grounded_loop_acts_on_a_model_of_short_episodes_of_the_teams_own_pr
     assert (report.name, report.episodes, report.options, report.episode_steps) == (
         "push_block-tiny-short-report", 400, spec.options, 10)
     # the fixed-arena teams (Table 3's push_block-fixed row) on a model of fixed-arena scenes
-    assert [r.id for r in fixed] == [f"loop/push_block-fixed/grounded/seed{k}" for k in range(5)]
+    assert [r.id for r in fixed] == [f"loop/push_block-fixed/grounded/seed{k}" for k in range(3)]
     assert all(r.team.arena == "fixed" and r.team.frame == "world" for r in fixed)
     fixed_model = fixed[0].perception
     assert fixed_model.id == "perception/push_block-tiny-fixed-short/world/grounded/seed0"
     assert fixed_model.dataset.options == {**spec.options, "rotate_arena": False}
     assert fixed_model.report.options == fixed_model.dataset.options
     assert (fixed_model.steps, fixed_model.geometry) == (model.steps, model.geometry)
-    dungeon = next(r for r in grounded if r.env == "dungeon_escape").perception
+    dungeon = next(r for r in experiments.grid("loop", "paper")  # every env, every seed
+                   if r.variant == "grounded" and r.env == "dungeon_escape").perception
     assert "shaping" not in dungeon.dataset.options and dungeon.dataset.max_steps is None
     assert "flip_east_west" not in dict(dungeon.settings)
     # seeds apart from every other dataset's, in every profile

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from .grid import (_preset_options, datasets, fair_marl_grid, grounded_grid, loop_grid,
-                   marl_grid, perception_grid)
+from .grid import (_preset_options, fair_marl_grid, grounded_grid, loop_grid, marl_grid,
+                   perception_grid)
 from .run_specs import MarlRun, PerceptionRun
 
 #: costs used by :func:`grid_cost`, measured on this project's 2-core machine with one thread a
@@ -125,8 +125,9 @@ def grid_cost(profile: str) -> dict:
         their scoring and recordings, and the play; counted apart, as ``grounded`` is, being
         the grounded grid's), ``marl`` (the first Table 3), ``marl_fair``
         (:func:`~hevbook.experiments.grid.fair_marl_grid` at its nominal steps) and
-        ``datasets`` (every other recording). ``runs`` also counts ``loop``, ``loop_grounded`` and ``marl_fair``
-        runs (``marl`` counts both MARL grids). ``marl_fair_at_cap_cpu_hours`` is the fair
+        ``datasets`` (the first grid's recordings and the paper variant's loop datasets).
+        ``runs`` also counts ``loop``, ``loop_grounded`` and ``marl_fair`` runs (``marl``
+        counts both MARL grids). ``marl_fair_at_cap_cpu_hours`` is the fair
         grid's cost if every run went to its cap: the bound on it.
     """
     grounded = grounded_grid(profile)
@@ -154,8 +155,9 @@ def grid_cost(profile: str) -> dict:
     grounded_models = loop_parts["loop_grounded"][1].values()
     grounded_sets = {d.name: d for r in grounded for d in (r.dataset, r.report, r.heldout)
                      if d is not None}
-    record = recording([d for n, d in datasets(profile).items() if n not in grounded_sets]
-                       + [m.dataset for m in paper_models])
+    # the first grid's recordings: the datasets its runs train and score on
+    first_sets = {d.name: d for r in perception for d in (r.dataset, r.heldout) if d is not None}
+    record = recording(list(first_sets.values()) + [m.dataset for m in paper_models])
     hours = {"perception": sum(map(training_cost, perception)) / 3600,
              "grounded": (sum(training_cost(r) + scoring_cost(r) for r in grounded)
                           + recording(grounded_sets.values())) / 3600,

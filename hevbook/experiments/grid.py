@@ -279,15 +279,28 @@ def perception_grid(profile: str) -> list[PerceptionRun]:
 GROUNDING_ABLATIONS = ("none", "true")
 #: the cells of the grounded grid that get every seed of the profile, as (dataset, target);
 #: every other cell gets the first seed. Table 2's comparison in the paper's setting (the arena
-#: fixed) turns on these: the world frame of Push Block and Dungeon Escape, and Push Block's ego
-#: frame beside it. Planar Construction's world frame has one seed: at seed 0 its pose head did
-#: not place the agents (a median error of 17 m), and two more seeds of a model that does not
-#: localise would take about 2.7 CPU-hours to say little more. Every seed of every cell would
-#: cost about 47 CPU-hours of training and scoring by the measured costs
+#: fixed) turns on these: all three frames of Push Block, so that its frame claim is decided over
+#: every frame with the seeds a verdict takes, and the world frame of Dungeon Escape, so that its
+#: model is weighed against the map prior. Planar Construction's world frame has one seed: at
+#: seed 0 its pose head did not place the agents (a median error of 17 m), and two more seeds of
+#: a model that does not localise would take about 2.7 CPU-hours to say little more. Every seed
+#: of every cell would cost about 47 CPU-hours of training and scoring by the measured costs
 #: (:mod:`hevbook.experiments.cost`); the grounded grids may spend 25
 #: (:data:`~hevbook.experiments.cost.GROUNDED_BUDGET_CPU_HOURS`).
 GROUNDED_EVERY_SEED = (("push_block-fixed-short", "world"), ("push_block-fixed-short", "ego"),
+                       ("push_block-fixed-short", "ego_forward"),
                        ("dungeon_escape-fixed-short", "world"))
+#: per profile: the cells of the grounded grid left out, as (dataset, target). The book grid
+#: leaves out two cells that would have had one seed each, so no verdict: Dungeon Escape's
+#: rotated arena (Push Block's rotated row is the harder setting the grounded model is tried
+#: in, and the paper's variant has Dungeon Escape's rotated row, with every frame and seed) and
+#: Planar Construction's ego_forward frame (its ego frame stands for the ego frames there). With
+#: their datasets, about 2.5 CPU-hours by the measured costs, which the budget no longer had
+#: once every Push Block frame got its seeds.
+GROUNDED_LEFT_OUT = {"ci": (),
+                     "book": (("dungeon_escape-rotated-short", "world"),
+                              ("planar_construction-short", "ego_forward")),
+                     "paper": ()}
 
 
 def grounded_grid(profile: str) -> list[PerceptionRun]:
@@ -297,14 +310,15 @@ def grounded_grid(profile: str) -> list[PerceptionRun]:
 
     * Push Block with the arena fixed, seed 0: world and ego frames, the paper's variant and
       the true-pose ceiling (:data:`GROUNDING_ABLATIONS`, world frame), ego_forward; then
-      seeds 1 and 2 of world and ego;
+      seeds 1 and 2 of every frame;
     * Push Block rotated, world frame (the harder row);
     * Dungeon Escape fixed, seed 0 of every frame, rotated in the world frame, then the fixed
       world frame's seeds 1 and 2;
     * Planar Construction (also scored on held-out colours), seed 0 of every frame.
 
     The cells of :data:`GROUNDED_EVERY_SEED` get every seed of the profile, the others its
-    first, so that the grid fits its budget.
+    first, and the cells of :data:`GROUNDED_LEFT_OUT` are left out, so that the grid fits its
+    budget.
 
     Args:
         profile: ``"ci"``, ``"book"`` or ``"paper"``.
@@ -331,7 +345,7 @@ def grounded_grid(profile: str) -> list[PerceptionRun]:
     runs = [run(fixed, "world", first), run(fixed, "ego", first)]
     runs += [run(fixed, "world", first, g) for g in GROUNDING_ABLATIONS]
     runs.append(run(fixed, "ego_forward", first))
-    runs += [run(fixed, target, seed) for seed in more for target in ("world", "ego")]
+    runs += [run(fixed, target, seed) for seed in more for target in FRAMES]
     runs.append(run("push_block-rotated-short", "world", first))
     for name, rotated in (("dungeon_escape-fixed-short", "dungeon_escape-rotated-short"),
                           ("planar_construction-short", None)):
@@ -342,7 +356,8 @@ def grounded_grid(profile: str) -> list[PerceptionRun]:
             runs += [run(name, "world", seed) for seed in more]
     every = [(r.dataset.name, r.target) for r in runs if r.seed != first]
     assert set(every) <= set(GROUNDED_EVERY_SEED), every  # the order above keeps the rule
-    return runs
+    left_out = set(GROUNDED_LEFT_OUT[profile])
+    return [r for r in runs if (r.dataset.name, r.target) not in left_out]
 
 
 def marl_grid(profile: str) -> list[MarlRun]:
@@ -498,6 +513,18 @@ def _preset_options(env: str, preset: str | None) -> dict:
 #: episode length or success to lose on a predicted map, and the 0.8 CPU-hour its loop would
 #: take goes to the tables.
 LOOP_ENVS = {"ci": ENV_ORDER, "book": ("push_block", "dungeon_escape"), "paper": ENV_ORDER}
+#: per profile: which teams also play on a grounded model's maps, as ``(envs, team seeds with the
+#: arena rotated, team seeds with the arena fixed)``; ``None`` for every seed. The book grid
+#: plays Push Block only, since its target is Push Block's, and spends its seeds on the paper's
+#: setting: the first three teams trained with the arena fixed (the fewest a verdict takes,
+#: :data:`~hevbook.experiments.verdicts.MIN_SEEDS`), and the rotated arena's first team as a
+#: look at the harder setting. Each team's loop trains its team again where the work directory
+#: has lost it (about 0.2 to 0.3 CPU-hours a Push Block team), and each model is trained again
+#: with its datasets (about 0.9): the four rotated seeds and Dungeon Escape's five with its
+#: model would take about 4 CPU-hours that the grounded grid's budget
+#: (:data:`~hevbook.experiments.cost.GROUNDED_BUDGET_CPU_HOURS`) does not have.
+GROUNDED_LOOP = {"ci": (ENV_ORDER, None, None), "book": (("push_block",), 1, 3),
+                 "paper": (ENV_ORDER, None, None)}
 
 #: env options that change rewards or limits only, not what a camera sees: left out of the
 #: closed loop's scene datasets.
@@ -510,7 +537,8 @@ def loop_grid(profile: str) -> list[LoopRun]:
     scenes, then again with the one grounded model of its env (``loop/ENV/grounded/seedK``);
     after them, the env's world-frame teams trained with the arena fixed (the paper's setting,
     Table 3's ``ENV-fixed`` row) on the maps of a grounded model of fixed-arena scenes
-    (``loop/ENV-fixed/grounded/seedK``).
+    (``loop/ENV-fixed/grounded/seedK``). The grounded loops play the envs and the first team
+    seeds of :data:`GROUNDED_LOOP`.
 
     The grounded model (:data:`GROUNDED_GEOMETRY`, :func:`grounded_settings`, world target,
     seed 0) is trained on many short episodes of the team's own preset (the grounded grid's
@@ -527,6 +555,7 @@ def loop_grid(profile: str) -> list[LoopRun]:
     """
     _check_profile(profile)
     s = _SCALE[profile]
+    grounded_envs, rotated_seeds, fixed_seeds = GROUNDED_LOOP[profile]
     runs = []
     for env in LOOP_ENVS[profile]:
         preset, _ = MARL_TASKS[profile][env]
@@ -548,16 +577,24 @@ def loop_grid(profile: str) -> list[LoopRun]:
         fixed_model = _loop_grounded_model(profile, env, name,
                                            {**options, "rotate_arena": False}, fixed=True)
         fixed = []
-        for team in marl_grid(profile):
-            if team.env != env or team.frame != "world" or team.row is not None:
-                continue
+        teams = [t for t in marl_grid(profile)
+                 if t.env == env and t.frame == "world" and t.row is None]
+        for team in teams:
             if team.arena != "fixed":
-                runs += [LoopRun(profile, team, model, s["loop_episodes"]),
-                         LoopRun(profile, team, grounded, s["loop_episodes"])]
-            else:
+                runs.append(LoopRun(profile, team, model, s["loop_episodes"]))
+                if env in grounded_envs and _among_first(team.seed, rotated_seeds, profile):
+                    runs.append(LoopRun(profile, team, grounded, s["loop_episodes"]))
+            elif env in grounded_envs and _among_first(team.seed, fixed_seeds, profile):
                 fixed.append(LoopRun(profile, team, fixed_model, s["loop_episodes"]))
         runs += fixed
     return runs
+
+
+def _among_first(seed: int, count: int | None, profile: str) -> bool:
+    """Whether a team seed is among a profile's first ``count`` MARL seeds (every seed for
+    ``None``)."""
+    seeds = _SCALE[profile]["marl_seeds"]
+    return count is None or seed in seeds[:count]
 
 
 def _loop_grounded_model(profile: str, env: str, name: str, options: dict,
