@@ -538,6 +538,18 @@ def test_a_grounded_run_is_scored_by_one_rule_beside_its_baselines(tmp_path):
     assert list(verdicts["all@0.4"]["moving"]) == ["agent", "block"]  # the goal is static
     assert again["claim"] == again["beats_prior"] == "reproduced"
     assert "HEV-CVT, paper's variant" in tables.report_markdown(again)
+    # a row with the world frame alone (the book's rotated row) is weighed against the map prior
+    # only: losing to it there, it leaves the frame claim as it was
+    alone = [_grounded_copy(grounded, "world", seed, 0.05) for seed in range(3)]
+    for r in alone:
+        r["run"]["dataset"] = {**r["run"]["dataset"], "name": "push_block-rotated-short"}
+    mixed = tables.report_table(many + alone)
+    assert again["rows"]["push_block-fixed-short"]["compares_frames"] is True
+    assert mixed["rows"]["push_block-rotated-short"]["compares_frames"] is False
+    assert (mixed["claim"], mixed["moving_classes"]) == ("reproduced", "reproduced")
+    assert mixed["beats_prior"] == "not reproduced"
+    assert "push_block-rotated-short, all cells, at 0.4: world frame only" in \
+        tables.report_markdown(mixed)
 
 
 def test_scene_dependence_tells_a_model_that_reads_its_scene_from_one_that_does_not():

@@ -201,9 +201,10 @@ def report_table(results: list[dict]) -> dict:
     Returns:
         ``{"rows": {dataset: {"env", "classes", "options", "frames": {frame: {variant:
         {"seeds", "train_minutes", "scores": {cells: {who: {key: interval}}}, "thresholds",
-        "pose", "heldout"}}}, "verdicts": {rule: {"verdict", "why", "moving": {class: ...}}}}},
-        "claim": verdict, "moving_classes": verdict, "beats_prior": verdict, "runs": n}``;
-        the claims are those of :data:`HEADLINE_RULE`.
+        "pose", "heldout"}}}, "compares_frames", "verdicts": {rule: {"verdict", "why",
+        "moving": {class: ...}}}}}, "claim": verdict, "moving_classes": verdict, "beats_prior":
+        verdict, "runs": n}``; the claims are those of :data:`HEADLINE_RULE`. A row with no grounded
+        ego-frame run (``compares_frames`` false) counts towards ``beats_prior`` only.
     """
     results = [r for r in results if r.get("report")]
     rows: dict[str, dict] = {}
@@ -231,13 +232,17 @@ def report_table(results: list[dict]) -> dict:
                 frames.setdefault(frame, {})[variant] = cell
         del row["_runs"]
         row["frames"] = frames
+        # a row with no grounded ego-frame run (the book grid's rotated Push Block row) weighs
+        # the world frame against the map prior only: it is no comparison of frames
+        row["compares_frames"] = any("grounded" in frames.get(f, {})
+                                     for f in FRAMES if f != "world")
         row["verdicts"] = _report_verdicts(frames, row["classes"])
-    headline = [r["verdicts"].get(HEADLINE_RULE) for r in rows.values()]
-    headline = [v for v in headline if v is not None]
-    return {"rows": rows, "claim": overall([v["verdict"] for v in headline]),
-            "moving_classes": overall([m["world_beats_ego"] for v in headline
-                                        for m in v["moving"].values()]),
-            "beats_prior": overall([m["world_beats_prior"] for v in headline
+    headline = [(r["verdicts"].get(HEADLINE_RULE), r["compares_frames"]) for r in rows.values()]
+    headline = [(v, frames) for v, frames in headline if v is not None]
+    return {"rows": rows, "claim": overall([v["verdict"] for v, frames in headline if frames]),
+            "moving_classes": overall([m["world_beats_ego"] for v, frames in headline if frames
+                                       for m in v["moving"].values()]),
+            "beats_prior": overall([m["world_beats_prior"] for v, _ in headline
                                      for m in v["moving"].values()]),
             "runs": len(results)}
 
@@ -341,12 +346,15 @@ def report_markdown(table: dict) -> str:
               f"**{table['moving_classes']}**; world-centric beats the map prior on the moving "
               f"classes: **{table['beats_prior']}**.", ""]
     for name, row in table["rows"].items():
+        frames = row["compares_frames"]
         for rule, v in row["verdicts"].items():
-            lines.append(f"* {name}, {_rule_name(rule)}: pooled **{v['verdict']}** "
-                         f"({v['why']}); " + "; ".join(
-                             f"{c}: world beats the map prior **{m['world_beats_prior']}** "
-                             f"({m['why_prior']}), beats the ego frames **{m['world_beats_ego']}**"
-                             f" ({m['why_ego']})" for c, m in v["moving"].items()))
+            lines.append(f"* {name}, {_rule_name(rule)}: " + (
+                f"pooled **{v['verdict']}** ({v['why']}); " if frames
+                else "world frame only, so no comparison of frames; ") + "; ".join(
+                    f"{c}: world beats the map prior **{m['world_beats_prior']}** "
+                    f"({m['why_prior']})" + (f", beats the ego frames **{m['world_beats_ego']}**"
+                                             f" ({m['why_ego']})" if frames else "")
+                    for c, m in v["moving"].items()))
     return "\n".join(lines) + "\n"
 
 
