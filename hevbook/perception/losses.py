@@ -8,10 +8,13 @@ For a logit ``x`` with probability ``p = sigmoid(x)`` and a 0/1 target ``y``, wi
 ``gamma = 2`` damps the loss of the many cells that are already easy (the empty floor), so the
 few occupied cells carry the gradient. CVT (:ref:`design notes <design-hev-cvt>`) trains with
 ``alpha`` off (no
-``alpha_t`` factor); at this project's small training budgets a probe on Push Block found that
-agent and block probabilities never rose to the 0.4 threshold with alpha off, while
-``alpha = 0.75`` (weighting the occupied cells three to one) learned them, so 0.75 is the
-default of :class:`hevbook.perception.train.PerceptionTrainConfig` and ``None`` turns it off.
+``alpha_t`` factor). An early probe of the paper's variant on Push Block found that agent and
+block probabilities never rose to the 0.4 threshold with alpha off, while ``alpha = 0.75``
+(weighting the occupied cells three to one) learned them, so 0.75 is the default of
+:class:`hevbook.perception.train.PerceptionTrainConfig` and ``None`` turns it off. The grounded
+model learns either way, and 0.75 only moves where its best threshold lies (0.52 to 0.56 against
+0.42 to 0.46 with alpha off; the loss row of the :ref:`design notes <design-hev-cvt>` gives the
+measurement), and a new model should train with alpha off so that 0.4 means what the paper means.
 
 With ``mask`` the loss counts only the cells it marks (CVT trains on visible cells only,
 filtering its labels by visibility; :mod:`hevbook.data.visibility` gives the mask here):
