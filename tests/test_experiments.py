@@ -550,6 +550,24 @@ def test_a_grounded_run_is_scored_by_one_rule_beside_its_baselines(tmp_path):
     assert mixed["beats_prior"] == "not reproduced"
     assert "push_block-rotated-short, all cells, at 0.4: world frame only" in \
         tables.report_markdown(mixed)
+    # a frame the results' profile leaves out of its grid (the book's Planar Construction
+    # ego_forward) is not waited for: the verdicts weigh the frames the grid holds, and say so
+    held = [_grounded_copy(grounded, frame, seed, scale) for seed in range(3)
+            for frame, scale in (("world", 0.6), ("ego", 0.3))]
+    for r in held:
+        r["run"]["dataset"] = {**r["run"]["dataset"], "name": "planar_construction-short"}
+    waiting = tables.report_table(held)["rows"]["planar_construction-short"]  # ci: none left out
+    assert waiting["left_out"] == [] and waiting["verdicts"]["all@0.4"]["verdict"] == \
+        "inconclusive"
+    assert waiting["verdicts"]["all@0.4"]["why"] == "no runs yet: ego_forward"
+    for r in held:
+        r["profile"] = "book"
+    book = tables.report_table(held)
+    assert book["rows"]["planar_construction-short"]["left_out"] == ["ego_forward"]
+    assert book["rows"]["planar_construction-short"]["verdicts"]["all@0.4"]["verdict"] == \
+        "reproduced"
+    assert "planar_construction-short, all cells, at 0.4: ego_forward left out of the grid" in \
+        tables.report_markdown(book)
 
 
 def test_scene_dependence_tells_a_model_that_reads_its_scene_from_one_that_does_not():

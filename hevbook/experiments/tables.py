@@ -27,6 +27,7 @@ from ..marl.convergence import ConvergenceRule, window_change
 from ..marl.evaluate import PAPER_UNIT
 from . import verdicts
 from .findings import LEARNED_SUCCESS, no_team_learned
+from .grid import GROUNDED_LEFT_OUT
 from .run_specs import FRAMES, marl_column_name, marl_row_name
 from .verdicts import compare, explain, interval, overall, p_improvement
 
@@ -201,12 +202,16 @@ def report_table(results: list[dict]) -> dict:
     Returns:
         ``{"rows": {dataset: {"env", "classes", "options", "frames": {frame: {variant:
         {"seeds", "train_minutes", "scores": {cells: {who: {key: interval}}}, "thresholds",
-        "pose", "heldout"}}}, "compares_frames", "verdicts": {rule: {"verdict", "why",
-        "moving": {class: ...}}}}}, "claim": verdict, "moving_classes": verdict, "beats_prior":
-        verdict, "runs": n}``; the claims are those of :data:`HEADLINE_RULE`. A row with no grounded
-        ego-frame run (``compares_frames`` false) counts towards ``beats_prior`` only.
+        "pose", "heldout"}}}, "compares_frames", "left_out", "verdicts": {rule: {"verdict",
+        "why", "moving": {class: ...}}}}}, "claim": verdict, "moving_classes": verdict,
+        "beats_prior": verdict, "runs": n}``; the claims are those of :data:`HEADLINE_RULE`. A row
+        with no grounded ego-frame run (``compares_frames`` false) counts towards ``beats_prior``
+        only. ``left_out`` lists the ego frames that the results' profile leaves out of the grid
+        (:data:`~hevbook.experiments.grid.GROUNDED_LEFT_OUT`): the verdicts weigh the world frame
+        against the ego frames the grid holds, rather than wait for runs it will never make.
     """
     results = [r for r in results if r.get("report")]
+    left_out = {cell for r in results for cell in GROUNDED_LEFT_OUT.get(r.get("profile"), ())}
     rows: dict[str, dict] = {}
     for r in results:
         run = r["run"]
@@ -215,7 +220,7 @@ def report_table(results: list[dict]) -> dict:
             "env": run["dataset"]["env"], "classes": r["classes"],
             "options": run["dataset"]["options"], "_runs": {}})
         row["_runs"].setdefault((run["target"], variant), []).append(r)
-    for row in rows.values():
+    for name, row in rows.items():
         keys = [f"iou@{t}{suffix}" for t in REPORT_THRESHOLDS
                 for suffix in [""] + [f"/{c}" for c in row["classes"]]]
         frames: dict[str, dict] = {}
@@ -236,7 +241,8 @@ def report_table(results: list[dict]) -> dict:
         # the world frame against the map prior only: it is no comparison of frames
         row["compares_frames"] = any("grounded" in frames.get(f, {})
                                      for f in FRAMES if f != "world")
-        row["verdicts"] = _report_verdicts(frames, row["classes"])
+        row["left_out"] = [f for f in FRAMES if (name, f) in left_out and f not in frames]
+        row["verdicts"] = _report_verdicts(frames, row["classes"], row["left_out"])
     headline = [(r["verdicts"].get(HEADLINE_RULE), r["compares_frames"]) for r in rows.values()]
     headline = [(v, frames) for v, frames in headline if v is not None]
     return {"rows": rows, "claim": overall([v["verdict"] for v, frames in headline if frames]),
@@ -247,8 +253,9 @@ def report_table(results: list[dict]) -> dict:
             "runs": len(results)}
 
 
-def _report_verdicts(frames: dict, classes) -> dict:
-    """The grounded model's verdicts of every rule of a row of :func:`report_table`."""
+def _report_verdicts(frames: dict, classes, left_out=()) -> dict:
+    """The grounded model's verdicts of every rule of a row of :func:`report_table`, against
+    the ego frames not in ``left_out``."""
     def grounded(frame, cells, who, key):
         cell = frames.get(frame, {}).get("grounded")
         if cell is None or cells not in cell["scores"]:
@@ -257,7 +264,7 @@ def _report_verdicts(frames: dict, classes) -> dict:
 
     rules = sorted({c for f in frames.values() for v in f.values() for c in v["scores"]},
                    key=["all", "visible"].index)
-    ego = [f for f in FRAMES if f != "world"]
+    ego = [f for f in FRAMES if f != "world" and f not in left_out]
     out = {}
     for cells in rules:
         for t in REPORT_THRESHOLDS:
@@ -347,8 +354,10 @@ def report_markdown(table: dict) -> str:
               f"classes: **{table['beats_prior']}**.", ""]
     for name, row in table["rows"].items():
         frames = row["compares_frames"]
+        left = (f"{', '.join(row['left_out'])} left out of the grid; "
+                if frames and row["left_out"] else "")
         for rule, v in row["verdicts"].items():
-            lines.append(f"* {name}, {_rule_name(rule)}: " + (
+            lines.append(f"* {name}, {_rule_name(rule)}: " + left + (
                 f"pooled **{v['verdict']}** ({v['why']}); " if frames
                 else "world frame only, so no comparison of frames; ") + "; ".join(
                     f"{c}: world beats the map prior **{m['world_beats_prior']}** "
