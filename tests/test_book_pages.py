@@ -127,6 +127,9 @@ def test_findings_markdown_reads_the_committed_results():
     for kind, verdict in (("perception", summaries["perception"]["claim"]),
                           ("marl", summaries["marl"]["claim"])):
         assert verdict in text, kind
+    # Table 2 again, the grounded model's, follows the first Table 2
+    again = summaries["perception"]["report"]
+    assert f"**Table 2 again, a model that localises: {again['claim']} pooled" in text
     # a row where every team timed out is told as such, not as a close comparison
     unlearned = [n for n, r in summaries["marl"]["rows"].items()
                  if r["verdict"] and findings.no_team_learned(r)]

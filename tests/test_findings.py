@@ -113,6 +113,39 @@ def test_perception_findings_group_the_datasets_by_verdict():
     assert told["headline"].startswith("not reproduced: the world-centric model is best in 1 of 2")
 
 
+def test_report_findings_tell_only_the_comparisons_a_row_decides():
+    def moving(ego, prior):
+        return {"world_beats_ego": ego, "world_beats_prior": prior}
+
+    def row(env, options, compares, verdict, classes):
+        return {"env": env, "options": options, "compares_frames": compares,
+                "frames": {"world": {"grounded": {"seeds": [0, 1, 2]}}},
+                "verdicts": {"all@0.4": {"verdict": verdict, "moving": classes}}}
+
+    rows = {"push_block-fixed-short": row(
+                "push_block", {"rotate_arena": False}, True, "reproduced",
+                {"agent": moving("not reproduced", "reproduced"),
+                 "block": moving("inconclusive", "reproduced")}),
+            "dungeon_escape-fixed-short": row(
+                "dungeon_escape", {}, True, "inconclusive",
+                {"dragon": moving("inconclusive", "reproduced")}),
+            "push_block-rotated-short": row(
+                "push_block", {"rotate_arena": True}, False, "inconclusive",
+                {"agent": moving("inconclusive", "inconclusive")})}
+    told = findings.report_findings({"rows": rows, "claim": "inconclusive",
+                                     "moving_classes": "not reproduced",
+                                     "headline_rule": "all@0.4"})
+    assert (told["verdict"], told["moving"]) == ("inconclusive", "not reproduced")
+    first, second, last = told["found"]
+    assert first.startswith("On Push Block (arena fixed): world-centric against both ego frames, "
+                            "pooled **reproduced**, on agent **not reproduced** and on block")
+    assert "beats the map prior on agent and block" in first
+    # frames undecided in Dungeon Escape: only the prior comparison is told
+    assert second == ("On Dungeon Escape: the world-centric model beats the map prior on dragon, "
+                      "whole intervals apart.")
+    assert last == "One more row decides nothing: too few seeds, or the world frame alone."
+
+
 def test_loop_findings_read_the_signs_of_the_intervals():
     row = {"env": "dungeon_escape", "preset": "book",
            "variants": {"ground_truth": {"success": iv(0.45, 0.3, 0.6)},

@@ -160,6 +160,44 @@ def perception_findings(table: dict) -> dict:
                         f"{len(table['rows'])} datasets"}
 
 
+def report_findings(report: dict) -> dict:
+    """Table 2 again in sentences: what the grounded model's verdicts decide, under the table's
+    headline rule, row by row.
+
+    Args:
+        report: ``table2.json``'s ``report`` (:func:`~hevbook.experiments.tables.report_table`).
+
+    Returns:
+        ``{"verdict", "moving", "found": [sentence, ...]}``: the claim pooled and on the moving
+        classes, and a sentence for each row where a comparison is decided (world-centric
+        against both ego frames, world-centric against the map prior); a last sentence says how
+        many rows decide nothing, too few seeds or no frames to compare.
+    """
+    found, undecided = [], 0
+    for name, row in report["rows"].items():
+        rule = row["verdicts"].get(report["headline_rule"])
+        if rule is None:
+            continue
+        title, told = dataset_title(name, row), []
+        ego = {c: m["world_beats_ego"] for c, m in rule["moving"].items()}
+        if row["compares_frames"] and (rule["verdict"] != "inconclusive"
+                                       or set(ego.values()) != {"inconclusive"}):
+            told.append(f"world-centric against both ego frames, pooled **{rule['verdict']}**, "
+                        + _and([f"on {c} **{v}**" for c, v in ego.items()]))
+        beaten = [c for c, m in rule["moving"].items() if m["world_beats_prior"] == "reproduced"]
+        if beaten:
+            told.append(f"the world-centric model beats the map prior on {_and(beaten)}, whole "
+                        "intervals apart")
+        if told:
+            found.append(f"On {title}: " + "; ".join(told) + ".")
+        else:
+            undecided += 1
+    if undecided:
+        rows = "One more row decides" if undecided == 1 else f"{undecided} more rows decide"
+        found.append(f"{rows} nothing: too few seeds, or the world frame alone.")
+    return {"verdict": report["claim"], "moving": report["moving_classes"], "found": found}
+
+
 def _row_title(row: dict) -> str:
     # the first Table 3 rotated every arena but Push Block's fixed row; the fair one says it
     shown = row["env"] == "push_block" or (row.get("cap") is not None and row["arena"] != "none")
@@ -449,7 +487,8 @@ def findings_markdown(summaries: dict[str, dict]) -> str:
         summaries: from :func:`read_summaries`.
 
     Returns:
-        Markdown: a paragraph each for Table 2, Table 3 and the closed loop. Table 3's
+        Markdown: a paragraph each for Table 2, Table 2 again (where the grounded grid has
+        results, :func:`report_findings`), Table 3 and the closed loop. Table 3's
         paragraph leads with the fair table's verdict (:func:`fair_marl_findings`) once one of
         its primary rows has finished runs, and tells the first grid's after it; before that,
         the first grid's alone.
@@ -473,9 +512,18 @@ def findings_markdown(summaries: dict[str, dict]) -> str:
         table3 = (f"**Table 3, multi-agent training: {marl['verdict']}.** The paper: "
                   f"{marl['paper']}. Here, over several seeds and on smaller presets of the "
                   "tasks. " + " ".join(marl["found"]))
-    return "\n\n".join([
-        f"**Table 2, perception: {perception['verdict']}.** The paper: {perception['paper']}. "
-        "Here, over several seeds. " + " ".join(perception["found"]),
+    table2 = [f"**Table 2, perception: {perception['verdict']}.** The paper: "
+              f"{perception['paper']}. Here, over several seeds. " + " ".join(perception["found"])]
+    report = summaries["perception"].get("report")
+    if report and report["runs"]:
+        again = report_findings(report)
+        table2.append(
+            "**Table 2 again, a model that localises: " + again["verdict"] + " pooled, "
+            + again["moving"] + " on the classes that move.** The grounded HEV-CVT estimates "
+            "each agent's pose from its own pictures and is never given one; every model and "
+            "baseline is scored on fresh episodes by one rule (the verdicts here are those of IoU "
+            "at 0.4 on all cells; chapter 6 gives the other rules). " + " ".join(again["found"]))
+    return "\n\n".join(table2 + [
         table3,
         "**The closed loop, which the paper did not measure.** " + " ".join(loop["found"]),
     ]) + "\n"

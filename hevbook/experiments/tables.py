@@ -204,7 +204,8 @@ def report_table(results: list[dict]) -> dict:
         {"seeds", "train_minutes", "scores": {cells: {who: {key: interval}}}, "thresholds",
         "pose", "heldout"}}}, "compares_frames", "left_out", "verdicts": {rule: {"verdict",
         "why", "moving": {class: ...}}}}}, "claim": verdict, "moving_classes": verdict,
-        "beats_prior": verdict, "runs": n}``; the claims are those of :data:`HEADLINE_RULE`. A row
+        "beats_prior": verdict, "runs": n, "headline_rule": rule}``; the claims are those of
+        :data:`HEADLINE_RULE`, which ``headline_rule`` names. A row
         with no grounded ego-frame run (``compares_frames`` false) counts towards ``beats_prior``
         only. ``left_out`` lists the ego frames that the results' profile leaves out of the grid
         (:data:`~hevbook.experiments.grid.GROUNDED_LEFT_OUT`): the verdicts weigh the world frame
@@ -250,7 +251,7 @@ def report_table(results: list[dict]) -> dict:
                                        for m in v["moving"].values()]),
             "beats_prior": overall([m["world_beats_prior"] for v, _ in headline
                                      for m in v["moving"].values()]),
-            "runs": len(results)}
+            "runs": len(results), "headline_rule": HEADLINE_RULE}
 
 
 def _report_verdicts(frames: dict, classes, left_out=()) -> dict:
