@@ -65,6 +65,9 @@ CHROMEDRIVER = "/usr/bin/chromedriver"
 WINDOW_WIDTH = 1280
 WINDOW_HEIGHT = 900
 PAGE_TIMEOUT_S = 30.0
+# A full-page screenshot of a tall page (chapter 6 is about 87,000 px) renders for a minute or
+# more on a busy 2-core machine; it gets its own limit, not the page load's.
+SCREENSHOT_TIMEOUT_S = 300.0
 
 # Console messages that are known to be harmless: (name, regular expression matched against
 # the console entry's message, the reason it does not mean a broken book). Every entry ignored
@@ -412,17 +415,19 @@ def _full_page_screenshot(driver, path: Path) -> None:
     height = driver.execute_script(
         "return Math.max(document.documentElement.scrollHeight, document.body.scrollHeight);"
     )
-    driver.set_window_size(WINDOW_WIDTH, int(height))
-    # The window may be taller than its viewport (browser frame): grow it by the difference.
-    inner = driver.execute_script("return window.innerHeight;")
-    if inner < height:
-        driver.set_window_size(WINDOW_WIDTH, int(height + (height - inner)))
-    time.sleep(0.2)  # let the layout settle at the new size
-    path.parent.mkdir(parents=True, exist_ok=True)
+    driver.set_page_load_timeout(SCREENSHOT_TIMEOUT_S)  # the renderer's limit while it captures
     try:
+        driver.set_window_size(WINDOW_WIDTH, int(height))
+        # The window may be taller than its viewport (browser frame): grow it by the difference.
+        inner = driver.execute_script("return window.innerHeight;")
+        if inner < height:
+            driver.set_window_size(WINDOW_WIDTH, int(height + (height - inner)))
+        time.sleep(0.2)  # let the layout settle at the new size
+        path.parent.mkdir(parents=True, exist_ok=True)
         if not driver.save_screenshot(str(path)):
             raise WebDriverException("save_screenshot returned False")
     finally:
+        driver.set_page_load_timeout(PAGE_TIMEOUT_S)
         driver.set_window_size(WINDOW_WIDTH, WINDOW_HEIGHT)
 
 
